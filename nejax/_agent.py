@@ -1,0 +1,277 @@
+"""Agents: integrator order, prediction coefficients, exosystem and observer gain."""
+
+from collections.abc import Sequence
+from math import comb
+from typing import Any, Optional, Union
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._custom_types import Array, ArrayLike, Float
+from ._disturbance import Exosystem, observer_gain
+
+
+def _per_agent(value: Any, is_single) -> Optional[list]:
+    """`value` as a per-agent list, or `None` when it is one value shared by all."""
+    if value is None or is_single(value):
+        return None
+    return list(value)
+
+
+def _is_traced(x) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
+
+
+def default_coefficients(order: int) -> np.ndarray:
+    """$c_k = \\binom{r-1}{k}$: the prediction polynomial $(s + 1)^{r-1}$."""
+    return np.array([comb(order - 1, k) for k in range(1, order)], dtype=float)
+
+
+def check_prediction_coefficients(order: int, c: np.ndarray, where: str) -> None:
+    """Raise unless $c_{r-1} > 0$ and $c_{r-1}s^{r-1} + \\dots + c_1 s + 1$ is Hurwitz."""
+    if order == 1:
+        return
+    if c.shape != (order - 1,) or not np.all(np.isfinite(c)):
+        raise ValueError(
+            f"{where}: an order-{order} agent needs {order - 1} finite prediction "
+            f"coefficients c_1..c_{order - 1}, got {c}."
+        )
+    if c[-1] <= 0:
+        name = "`b`" if order == 2 else "`coefficients`"
+        raise ValueError(
+            f"{where}: {name} must have c_{order - 1} > 0 (b_i > 0 for order 2), got "
+            f"{c[-1]}."
+        )
+    roots = np.roots(np.concatenate([c[::-1], [1.0]]))
+    if np.any(roots.real >= 0):
+        raise ValueError(
+            f"{where}: the prediction polynomial c_{order - 1} s^{order - 1} + ... + "
+            f"c_1 s + 1 with c = {c} is not Hurwitz (roots {roots}); choose "
+            "coefficients of a stable polynomial, e.g. the default (s + 1)^(r - 1)."
+        )
+
+
+class Agents(eqx.Module):
+    """The agents' dynamics and learning-law parameters.
+
+    Agent `i` is an $r_i$-th order integrator $x_i^{(r_i)} = u_i + d_i$ with
+    disturbance $d_i = D_i w_i$, $\\dot w_i = S_i w_i$, running the law of the paper
+    (see `NOTES.md`): gradient play at the prediction
+    $\\gamma_i = x_i + \\sum_k c_k x_i^{(k)}$, a reduced-order internal-model observer
+    $\\xi_i$ with gain $K_i$ and, in partial information, Laplacian consensus on
+    estimates.
+
+    Every argument is either one value shared by all agents or a sequence with one
+    value per agent; orders, action sizes and exosystems may differ between agents.
+
+    **Arguments:**
+
+    - `order`: $r_i \\geq 1$ (1: velocity-actuated, 2: force-actuated).
+    - `b`: the prediction gain $b_i > 0$ of order-2 agents ($c_1 = b_i$; default 1).
+    - `coefficients`: $c_1, \\dots, c_{r-1}$ for any order, with $c_{r-1} > 0$ and
+      $c_{r-1}s^{r-1} + \\dots + c_1 s + 1$ Hurwitz (default $(s + 1)^{r-1}$).
+    - `disturbance`: an `Exosystem` $(S_i, D_i)$ or `None` (no disturbance).
+    - `observer_poles`: the spectrum of $S_i - K_i D_i$ (default all $-1$).
+    - `K`: the observer gain $K_i$ of shape `(q_i, n_i)`, instead of `observer_poles`.
+    - `internal_model`: `False` gives the paper's gradient-play baselines (no $\\xi_i$).
+    """
+
+    orders: tuple[int, ...] = eqx.field(static=True)
+    internal_model: bool = eqx.field(static=True)
+    disturbance_dims: tuple[int, ...] = eqx.field(static=True)
+    exosystem_sizes: tuple[int, ...] = eqx.field(static=True)
+    coefficients: Float[Array, "agents order_minus_one"]
+    S: Float[Array, "agents q q"]
+    D: Float[Array, "agents dim q"]
+    K: Float[Array, "agents q dim"]
+
+    def __init__(
+        self,
+        order: Union[int, Sequence[int]] = 1,
+        *,
+        b: Union[None, float, Sequence[float]] = None,
+        coefficients: Any = None,
+        disturbance: Union[None, Exosystem, Sequence[Optional[Exosystem]]] = None,
+        observer_poles: Any = None,
+        K: Any = None,
+        internal_model: bool = True,
+    ):
+        lists = {
+            "order": _per_agent(order, lambda v: np.ndim(v) == 0),
+            "b": _per_agent(b, lambda v: np.ndim(v) == 0),
+            "coefficients": _per_agent(
+                coefficients,
+                lambda v: len(v) == 0 or all(np.ndim(c) == 0 for c in v),
+            ),
+            "disturbance": _per_agent(disturbance, lambda v: isinstance(v, Exosystem)),
+            "observer_poles": _per_agent(
+                observer_poles, lambda v: all(np.ndim(p) == 0 for p in v)
+            ),
+            "K": _per_agent(K, lambda v: np.ndim(v) == 2),
+        }
+        lengths = {name: len(v) for name, v in lists.items() if v is not None}
+        if len(set(lengths.values())) > 1:
+            raise ValueError(
+                "Per-agent arguments must all have one entry per agent; got lengths "
+                + ", ".join(f"`{k}`: {n}" for k, n in lengths.items())
+                + "."
+            )
+        n_a = next(iter(lengths.values()), 1)
+        if n_a == 0:
+            raise ValueError("Per-agent arguments must not be empty.")
+
+        def pick(name, value, i):
+            return value if lists[name] is None else lists[name][i]
+
+        orders, coeffs, exos, gains = [], [], [], []
+        for i in range(n_a):
+            where = f"agent {i}" if n_a > 1 else "Agents"
+            r = pick("order", order, i)
+            if isinstance(r, bool) or not float(r).is_integer() or int(r) < 1:
+                raise ValueError(f"{where}: `order` must be an integer >= 1, got {r}.")
+            r = int(r)
+            bi = pick("b", b, i)
+            ci = pick("coefficients", coefficients, i)
+            if bi is not None and ci is not None:
+                raise ValueError(f"{where}: pass `b` or `coefficients`, not both.")
+            if bi is not None:
+                if r != 2:
+                    raise ValueError(
+                        f"{where}: `b` is the prediction gain of order-2 agents, but the "
+                        f"order is {r}; use `coefficients=[c_1, ..., c_{r - 1}]`."
+                    )
+                ci = jnp.reshape(jnp.asarray(bi, float), (1,))
+            if ci is None:
+                ci = jnp.asarray(default_coefficients(r))
+            ci = jnp.asarray(ci, float).reshape(-1)
+            if not _is_traced(ci):
+                check_prediction_coefficients(r, np.asarray(ci), where)
+            elif ci.shape != (r - 1,):
+                raise ValueError(
+                    f"{where}: an order-{r} agent needs {r - 1} prediction coefficients."
+                )
+            exo = pick("disturbance", disturbance, i)
+            if exo is not None and not isinstance(exo, Exosystem):
+                raise ValueError(
+                    f"{where}: `disturbance` must be an `nejax.disturbance.Exosystem` "
+                    f"or None, got {type(exo).__name__}."
+                )
+            Ki = pick("K", K, i)
+            poles = pick("observer_poles", observer_poles, i)
+            if exo is None:
+                if Ki is not None or poles is not None:
+                    raise ValueError(
+                        f"{where}: `K` / `observer_poles` need a `disturbance` exosystem."
+                    )
+                Ki = jnp.zeros((0, 0))
+            elif Ki is not None:
+                if poles is not None:
+                    raise ValueError(f"{where}: pass `K` or `observer_poles`, not both.")
+                Ki = jnp.asarray(Ki, float)
+                want = (exo.state_size, exo.output_size)
+                if Ki.shape != want:
+                    raise ValueError(
+                        f"{where}: `K` must have shape (q_i, n_i) = {want} for its "
+                        f"exosystem, got {Ki.shape}."
+                    )
+                if internal_model and not _is_traced((Ki, exo)):
+                    _check_observer(exo, Ki, where)
+            else:
+                if poles is None:
+                    poles = -np.ones(exo.state_size)
+                try:
+                    Ki = observer_gain(exo, poles)
+                except ValueError as error:
+                    raise ValueError(f"{where}: `observer_poles`: {error}") from error
+            orders.append(r)
+            coeffs.append(ci)
+            exos.append(exo)
+            gains.append(Ki)
+
+        r_max = max(orders)
+        q = max([e.state_size if e is not None else 0 for e in exos])
+        m = max([e.output_size if e is not None else 0 for e in exos])
+        dtype = jnp.result_type(float)
+        self.orders = tuple(orders)
+        self.internal_model = bool(internal_model)
+        self.disturbance_dims = tuple(
+            e.output_size if e is not None else 0 for e in exos
+        )
+        self.exosystem_sizes = tuple(e.state_size if e is not None else 0 for e in exos)
+        self.coefficients = jnp.stack(
+            [jnp.pad(c, (0, r_max - 1 - c.shape[0])) for c in coeffs]
+        ).astype(dtype)
+        self.S = jnp.stack(
+            [
+                _pad2(e.S if e is not None else jnp.zeros((0, 0)), q, q)
+                for e in exos
+            ]
+        ).astype(dtype)
+        self.D = jnp.stack(
+            [
+                _pad2(e.D if e is not None else jnp.zeros((0, 0)), m, q)
+                for e in exos
+            ]
+        ).astype(dtype)
+        self.K = jnp.stack([_pad2(k, q, m) for k in gains]).astype(dtype)
+
+    @property
+    def num_agents(self) -> int:
+        """How many agents these parameters describe (1 when shared by all)."""
+        return len(self.orders)
+
+    @property
+    def max_order(self) -> int:
+        return max(self.orders)
+
+    @property
+    def exosystem_size(self) -> int:
+        return self.S.shape[-1]
+
+    def exosystem(self, i: int) -> Optional[Exosystem]:
+        """Agent `i`'s exosystem, unpadded (`None` without disturbance)."""
+        if self.disturbance_dims[i] == 0:
+            return None
+        q, n = self.exosystem_sizes[i], self.disturbance_dims[i]
+        return Exosystem(self.S[i, :q, :q], self.D[i, :n, :q])
+
+    def broadcast(self, num_agents: int) -> "Agents":
+        """The same parameters repeated for `num_agents` agents."""
+        if self.num_agents == num_agents:
+            return self
+        if self.num_agents != 1:
+            raise ValueError(
+                f"`agents` describes {self.num_agents} agents but the game has "
+                f"{num_agents}; give one value per agent or one shared value."
+            )
+
+        def tile(x):
+            return jnp.broadcast_to(x, (num_agents,) + x.shape[1:])
+
+        new = jax.tree_util.tree_map(tile, self)
+        # `new` is a fresh copy, so setting its static fields cannot leak into `self`.
+        for name in ("orders", "disturbance_dims", "exosystem_sizes"):
+            object.__setattr__(new, name, getattr(self, name) * num_agents)
+        return new
+
+
+def _pad2(x: Array, rows: int, cols: int) -> Array:
+    return jnp.pad(x, ((0, rows - x.shape[0]), (0, cols - x.shape[1])))
+
+
+def _check_observer(exo: Exosystem, K: Array, where: str) -> None:
+    A = np.asarray(exo.S) - np.asarray(K) @ np.asarray(exo.D)
+    eig = np.linalg.eigvals(A)
+    if not np.all(np.isfinite(eig)) or np.any(eig.real >= 0):
+        raise ValueError(
+            f"{where}: `K` does not make S - K D Hurwitz (eigenvalues {eig}); the "
+            "disturbance estimate would not converge. Choose `observer_poles` instead, "
+            "or a K with sigma(S - K D) in the open left half-plane."
+        )
+
+
+def observer_matrix(agents: Agents) -> Float[Array, "agents q q"]:
+    """$S_i - K_i D_i$ for every agent."""
+    return agents.S - agents.K @ agents.D

@@ -1,0 +1,333 @@
+"""The closed loop of NOTES.md: one law for every order, full or partial information."""
+
+from typing import Optional
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._agent import Agents
+from ._custom_types import Array, ArrayLike, Float
+from ._game import Game, own_gradients
+from ._graph import apply_laplacian, Graph, is_connected
+
+
+class LoopState(eqx.Module):
+    """The closed loop's state, per agent and zero-padded to the largest action size.
+
+    - `actions`: $x_i$, shape `(N, m)`.
+    - `derivatives`: $v_i^k = x_i^{(k)}$, $k = 1..r-1$, shape `(N, r - 1, m)`.
+    - `observer`: $\\xi_i$, shape `(N, q)`.
+    - `estimates`: $\\boldsymbol{\\gamma}^i$ in partial information, shape `(N, n)` (the
+      own block is unused: the real prediction replaces it), else `None`.
+    - `exosystem`: $w_i$, shape `(N, q)`; the disturbance is $d_i = D_i w_i$.
+    """
+
+    actions: Float[Array, "agents m"]
+    derivatives: Float[Array, "agents order_minus_one m"]
+    observer: Float[Array, "agents q"]
+    estimates: Optional[Float[Array, "agents n"]]
+    exosystem: Float[Array, "agents q"]
+
+
+class ClosedLoop(eqx.Module):
+    """All agents' learning dynamics interconnected with the game (and the graph).
+
+    **Arguments:**
+
+    - `game`: the `Game`.
+    - `agents`: the `Agents` (one shared set of parameters, or one per agent).
+    - `graph`: the communication `Graph` for partial information; `None` for full
+      information.
+
+    `ClosedLoop.vector_field(t, state, args)` is the right-hand side, usable directly
+    as a `diffrax.ODETerm`. Every closed loop of the paper is a configuration:
+
+    | paper | order | graph | internal_model |
+    |---|---|---|---|
+    | GradDyn | 1 | None | False |
+    | GradDynPartialInfo | 1 | Graph | False |
+    | AgentFullInfo | 1 | None | True |
+    | AgentPartialInfo | 1 | Graph | True |
+    | doubleIntDynDist | 2 | None | True |
+    | doubleIntDynDistPart | 2 | Graph | True |
+    | multiIntDyn | r | Graph | True (coefficients with $c_{r-1} = 1$) |
+    """
+
+    game: Game
+    agents: Agents
+    graph: Optional[Graph]
+
+    def __init__(self, game: Game, agents: Agents, graph: Optional[Graph] = None):
+        if not isinstance(game, Game):
+            raise ValueError(f"`game` must be a `nejax.Game`, got {type(game).__name__}.")
+        if not isinstance(agents, Agents):
+            raise ValueError(
+                f"`agents` must be a `nejax.Agents`, got {type(agents).__name__}."
+            )
+        agents = agents.broadcast(game.num_agents)
+        m = game.max_action_size
+        for i, (dim, n_i) in enumerate(zip(agents.disturbance_dims, game.action_sizes)):
+            if dim not in (0, n_i):
+                raise ValueError(
+                    f"agent {i}'s disturbance has {dim} outputs but its action size is "
+                    f"{n_i}; give it an exosystem with `D` of shape ({n_i}, q)."
+                )
+        pad = m - agents.D.shape[1]
+        agents = eqx.tree_at(
+            lambda a: (a.D, a.K),
+            agents,
+            (
+                jnp.pad(agents.D, ((0, 0), (0, pad), (0, 0))),
+                jnp.pad(agents.K, ((0, 0), (0, 0), (0, pad))),
+            ),
+        )
+        if graph is not None:
+            if not isinstance(graph, Graph):
+                raise ValueError(
+                    f"`graph` must be a `nejax.Graph` or None, got {type(graph).__name__}."
+                )
+            if graph.num_nodes != game.num_agents:
+                raise ValueError(
+                    f"`graph` has {graph.num_nodes} nodes but the game has "
+                    f"{game.num_agents} agents; use a graph with one node per agent."
+                )
+            concrete = not isinstance(graph.adjacency, jax.core.Tracer)
+            if concrete and graph.adjacency.ndim == 2 and not is_connected(graph):
+                raise ValueError(
+                    "`graph` is disconnected: partial information needs a connected "
+                    "communication graph (lambda_2 > 0); add edges or use full "
+                    "information (`graph=None`)."
+                )
+        self.game = game
+        self.agents = agents
+        self.graph = graph
+
+    @property
+    def partial_information(self) -> bool:
+        return self.graph is not None
+
+    # Static per-agent structure, from the orders (numpy, built at trace time).
+
+    def _order_structure(self):
+        orders = np.asarray(self.agents.orders)
+        r = self.agents.max_order
+        k = np.arange(r)
+        pred_mask = k[None, :] < orders[:, None]
+        sigma_mask = (k[None, :] >= 1) & (k[None, :] < orders[:, None])
+        top = (k[None, :] == (orders[:, None] - 1)).astype(float)
+        chain = np.zeros((len(orders), r, r))
+        for i, ri in enumerate(orders):
+            for j in range(ri - 1):
+                chain[i, j, j + 1] = 1.0
+        return pred_mask, sigma_mask, top, chain
+
+    def own_block_mask(self) -> np.ndarray:
+        """`(N, n)` boolean: entry `(i, j)` is in agent `i`'s own block."""
+        game = self.game
+        mask = np.zeros((game.num_agents, game.num_actions), dtype=bool)
+        for i, (o, s) in enumerate(zip(game.offsets, game.action_sizes)):
+            mask[i, o : o + s] = True
+        return mask
+
+    def predictions(self, state: LoopState) -> Float[Array, "agents m"]:
+        """$\\gamma_i = x_i + \\sum_k c_k v_i^k$."""
+        pred_mask, _, _, _ = self._order_structure()
+        chain = self._chain_states(state)
+        c = self._full_coefficients()
+        return jnp.einsum("nk,nkm->nm", jnp.where(pred_mask, c, 0.0), chain)
+
+    def _chain_states(self, state: LoopState) -> Array:
+        return jnp.concatenate([state.actions[:, None, :], state.derivatives], axis=1)
+
+    def _full_coefficients(self) -> Array:
+        c = self.agents.coefficients
+        return jnp.concatenate([jnp.ones(c.shape[:1] + (1,), c.dtype), c], axis=1)
+
+    def stacked_predictions(self, state: LoopState) -> Float[Array, "agents n"]:
+        """$\\boldsymbol{\\gamma}^i$ per agent (own block its real prediction)."""
+        pred_flat = self.game.padded_to_flat(self.predictions(state))
+        n_agents, n = self.game.num_agents, self.game.num_actions
+        if state.estimates is None:
+            return jnp.broadcast_to(pred_flat, (n_agents, n))
+        return jnp.where(self.own_block_mask(), pred_flat[None, :], state.estimates)
+
+    def vector_field(self, t, state: LoopState, args=None) -> LoopState:
+        """The right-hand side of the closed loop, $\\dot y = f(y)$ (autonomous: $w$ is
+        part of the state)."""
+        del t, args
+        game, agents = self.game, self.agents
+        pred_mask, sigma_mask, top_sel, chain_matrix = self._order_structure()
+        z = self._chain_states(state)
+        c = self._full_coefficients()
+        # sigma_i = v^1 + c_1 v^2 + ... + c_{r-2} v^{r-1}: coefficient of z_k is c_{k-1}.
+        c_shifted = jnp.concatenate([jnp.zeros_like(c[:, :1]), c[:, :-1]], axis=1)
+        pred = jnp.einsum("nk,nkm->nm", jnp.where(pred_mask, c, 0.0), z)
+        sigma = jnp.einsum("nk,nkm->nm", jnp.where(sigma_mask, c_shifted, 0.0), z)
+        top = jnp.einsum("nk,nkm->nm", top_sel, z)
+        divisor = jnp.sum(c * top_sel, axis=1)
+
+        pred_flat = game.padded_to_flat(pred)
+        if self.graph is None:
+            stacked = jnp.broadcast_to(pred_flat, (game.num_agents, game.num_actions))
+            consensus_own = jnp.zeros_like(pred)
+            estimates_dot = None
+        else:
+            own = self.own_block_mask()
+            stacked = jnp.where(own, pred_flat[None, :], state.estimates)
+            e = apply_laplacian(self.graph, stacked)
+            idx, mask = game.padded_index()
+            consensus_own = jnp.where(
+                mask, jnp.take_along_axis(e, jnp.asarray(idx), axis=1), 0.0
+            )
+            estimates_dot = -jnp.where(own, 0.0, e)
+
+        grads = own_gradients(game, stacked)
+        feedback = grads + sigma / divisor[:, None] + consensus_own
+        if agents.internal_model:
+            zeta = jnp.einsum("nqm,nm->nq", agents.K, top) + state.observer
+            u = -feedback - jnp.einsum("nmq,nq->nm", agents.D, zeta)
+            observer_dot = jnp.einsum("nqp,np->nq", agents.S, zeta) + jnp.einsum(
+                "nqm,nm->nq", agents.K, feedback
+            )
+        else:
+            u = -feedback
+            observer_dot = jnp.zeros_like(state.observer)
+        d = jnp.einsum("nmq,nq->nm", agents.D, state.exosystem)
+        exosystem_dot = jnp.einsum("nqp,np->nq", agents.S, state.exosystem)
+        z_dot = jnp.einsum("nkj,njm->nkm", chain_matrix, z) + top_sel[:, :, None] * (
+            u + d
+        )[:, None, :]
+        return LoopState(
+            actions=z_dot[:, 0],
+            derivatives=z_dot[:, 1:],
+            observer=observer_dot,
+            estimates=estimates_dot,
+            exosystem=exosystem_dot,
+        )
+
+    def disturbance(self, state: LoopState) -> Float[Array, "agents m"]:
+        """$d_i = D_i w_i$."""
+        return jnp.einsum("nmq,nq->nm", self.agents.D, state.exosystem)
+
+    def disturbance_estimate(self, state: LoopState) -> Float[Array, "agents m"]:
+        """$\\hat d_i = D_i (K_i v_i^{r-1} + \\xi_i)$ (zero without internal model)."""
+        if not self.agents.internal_model:
+            return jnp.zeros_like(state.actions)
+        _, _, top_sel, _ = self._order_structure()
+        top = jnp.einsum("nk,nkm->nm", top_sel, self._chain_states(state))
+        zeta = jnp.einsum("nqm,nm->nq", self.agents.K, top) + state.observer
+        return jnp.einsum("nmq,nq->nm", self.agents.D, zeta)
+
+    def observer_error(self, state: LoopState) -> Float[Array, "agents q"]:
+        """$\\rho_i = w_i - (K_i v_i^{r-1} + \\xi_i)$, which obeys
+        $\\dot\\rho_i = (S_i - K_i D_i)\\rho_i$."""
+        _, _, top_sel, _ = self._order_structure()
+        top = jnp.einsum("nk,nkm->nm", top_sel, self._chain_states(state))
+        return state.exosystem - (
+            jnp.einsum("nqm,nm->nq", self.agents.K, top) + state.observer
+        )
+
+    def consensus_error(self, state: LoopState) -> Float[Array, ""]:
+        """$\\|\\boldsymbol{\\gamma} - 1_N \\otimes \\gamma\\|$: how far the agents'
+        estimates are from the real predictions (zero in full information)."""
+        if state.estimates is None:
+            return jnp.zeros((), state.actions.dtype)
+        pred_flat = self.game.padded_to_flat(self.predictions(state))
+        diff = jnp.where(self.own_block_mask(), 0.0, state.estimates - pred_flat[None])
+        return jnp.sqrt(jnp.sum(diff**2))
+
+    def initial_state(
+        self,
+        x0: Optional[ArrayLike] = None,
+        *,
+        v0: Optional[ArrayLike] = None,
+        xi0: Optional[ArrayLike] = None,
+        estimates0: Optional[ArrayLike] = None,
+        w0: Optional[ArrayLike] = None,
+    ) -> LoopState:
+        """A `LoopState` from initial conditions in the game's profile shape.
+
+        **Arguments** (all optional, zero by default):
+
+        - `x0`: actions, of the game's profile shape.
+        - `v0`: derivatives, shape `(r_max - 1, *profile_shape)`: `v0[k-1]` is
+          $x^{(k)}(0)$ (entries beyond an agent's order are ignored).
+        - `xi0`: observer states, shape `(N, q)`.
+        - `estimates0`: partial information only, shape `(N, *profile_shape)`; entry `i`
+          is agent `i`'s initial estimate of the profile (own block unused).
+        - `w0`: exosystem states, shape `(N, q)`, or a list of `N` arrays of sizes
+          $q_i$.
+        """
+        game, agents = self.game, self.agents
+        dtype = jnp.result_type(float)
+        n_agents, m, n = game.num_agents, game.max_action_size, game.num_actions
+        r, q = agents.max_order, agents.exosystem_size
+        shape = game.profile_shape
+
+        def read(name, value, want, default):
+            if value is None:
+                return jnp.zeros(default, dtype)
+            value = jnp.asarray(value, dtype)
+            if value.shape != want:
+                raise ValueError(
+                    f"`{name}` must have shape {want}, got {value.shape}."
+                )
+            _check_finite(name, value)
+            return value
+
+        x = read("x0", x0, shape, shape)
+        actions = game.flat_to_padded(game.to_flat(x))
+        v = read("v0", v0, (r - 1,) + shape, (r - 1,) + shape)
+        v = game.flat_to_padded(game.to_flat(v)) if r > 1 else jnp.zeros((0, n_agents, m))
+        v = jnp.moveaxis(v, 0, 1).reshape(n_agents, r - 1, m)
+        orders = np.asarray(agents.orders)
+        v = jnp.where((np.arange(1, r)[None, :] < orders[:, None])[:, :, None], v, 0.0)
+        xi = read("xi0", xi0, (n_agents, q), (n_agents, q))
+        if w0 is not None and not hasattr(w0, "shape") and isinstance(w0, (list, tuple)):
+            if len(w0) != n_agents:
+                raise ValueError(
+                    f"`w0` as a list needs one entry per agent ({n_agents}), got {len(w0)}."
+                )
+            rows = []
+            for i, wi in enumerate(w0):
+                wi = jnp.asarray(wi, dtype).reshape(-1)
+                if wi.shape[0] != agents.exosystem_sizes[i]:
+                    raise ValueError(
+                        f"`w0[{i}]` must have the size of agent {i}'s exosystem state "
+                        f"({agents.exosystem_sizes[i]}), got {wi.shape[0]}."
+                    )
+                rows.append(jnp.pad(wi, (0, q - wi.shape[0])))
+            w0 = jnp.stack(rows) if rows else None
+        w = read("w0", w0, (n_agents, q), (n_agents, q))
+        if self.graph is None:
+            if estimates0 is not None:
+                raise ValueError(
+                    "`estimates0` is for partial information; pass a `graph` or drop it."
+                )
+            estimates = None
+        else:
+            est = read("estimates0", estimates0, (n_agents,) + shape, (n_agents,) + shape)
+            estimates = game.to_flat(est).reshape(n_agents, n)
+        return LoopState(
+            actions=actions, derivatives=v, observer=xi, estimates=estimates, exosystem=w
+        )
+
+    def equilibrium(self, x_star: ArrayLike) -> LoopState:
+        """The equilibrium with $w = 0$: $x = x^*$, derivatives 0, estimates
+        $1_N \\otimes x^*$, $\\xi = 0$."""
+        game = self.game
+        flat = game.to_flat(jnp.asarray(x_star))
+        est = None
+        if self.graph is not None:
+            est = jnp.broadcast_to(flat, (game.num_agents, game.num_actions))
+        state = self.initial_state(x_star)
+        return eqx.tree_at(lambda s: s.estimates, state, est, is_leaf=lambda x: x is None)
+
+
+def _check_finite(name: str, value: Array) -> None:
+    if isinstance(value, jax.core.Tracer):
+        return
+    if not bool(jnp.all(jnp.isfinite(value))):
+        raise ValueError(f"`{name}` holds NaN or inf; initial conditions must be finite.")

@@ -1,0 +1,25 @@
+"""Type aliases shared across nejax."""
+
+from typing import Union
+
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+RealScalarLike = Union[float, int, np.floating, np.integer, Float[ArrayLike, ""]]
+Profile = Float[Array, "..."]
+"""An action profile: shape `(N, dim)` for equal action sizes, `(n,)` otherwise."""
+FlatProfile = Float[Array, " n"]
+PaddedActions = Float[Array, "agents dim"]
+Stacked = Float[Array, "agents n"]
+
+__all__ = [
+    "Array",
+    "ArrayLike",
+    "FlatProfile",
+    "Float",
+    "Int",
+    "PaddedActions",
+    "Profile",
+    "RealScalarLike",
+    "Stacked",
+]

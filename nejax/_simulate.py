@@ -1,0 +1,179 @@
+"""`simulate`: integrate a closed loop with diffrax."""
+
+from typing import Optional
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._agent import Agents
+from ._closed_loop import ClosedLoop, LoopState
+from ._custom_types import ArrayLike, RealScalarLike
+from ._game import Game, nash_equilibrium
+from ._graph import Graph
+from ._solution import Solution
+
+
+def simulate(
+    game: Game,
+    agents: Agents,
+    *,
+    t1: RealScalarLike,
+    graph: Optional[Graph] = None,
+    x0: Optional[ArrayLike] = None,
+    v0: Optional[ArrayLike] = None,
+    xi0: Optional[ArrayLike] = None,
+    estimates0: Optional[ArrayLike] = None,
+    w0: Optional[ArrayLike] = None,
+    t0: RealScalarLike = 0.0,
+    ts: Optional[ArrayLike] = None,
+    num_saves: int = 201,
+    solver: Optional[diffrax.AbstractSolver] = None,
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
+    dt0: Optional[RealScalarLike] = None,
+    max_steps: int = 100_000,
+    x_star: Optional[ArrayLike] = None,
+    adjoint: Optional[diffrax.AbstractAdjoint] = None,
+    throw: bool = True,
+) -> Solution:
+    """Simulate the closed loop of `game` and `agents` from $t_0$ to $t_1$.
+
+    **Arguments:**
+
+    - `game`, `agents`: the game and the agents' dynamics.
+    - `t1`: the final time.
+    - `graph`: the communication graph for partial information; `None` (default) for
+      full information.
+    - `x0`, `v0`, `xi0`, `estimates0`, `w0`: initial conditions, zero by default; see
+      `ClosedLoop.initial_state`. `w0` is the unknown disturbance state $w(0)$.
+    - `t0`: the initial time.
+    - `ts`: save times (default `num_saves` equally spaced times in $[t_0, t_1]$).
+    - `solver`: any diffrax solver (default `diffrax.Tsit5()`; the OSNR loops are
+      stiff: pass `diffrax.Kvaerno5()`).
+    - `rtol`, `atol`: tolerances of the PID step-size controller.
+    - `dt0`: the initial step (default: chosen by diffrax).
+    - `max_steps`: the step budget.
+    - `x_star`: the Nash equilibrium for `ne_error` (default: `game.nash_equilibrium()`).
+    - `adjoint`: diffrax adjoint for gradients (default
+      `diffrax.RecursiveCheckpointAdjoint()`: exact gradients of the discretised solve).
+    - `throw`: raise on solver failure; `False` reports it in `Solution.result`, which
+      is what a `vmap`-ped batch wants.
+
+    **Returns:** a `Solution`. Compiled once per game, agents structure, graph
+    structure and solver; `jax.jit`, `jax.vmap` (over `w0`, `x0`, graphs) and
+    `jax.grad` (through `agents.K`, `agents.coefficients`) all work.
+    """
+    loop = ClosedLoop(game, agents, graph)
+    y0 = loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0, w0=w0)
+    dtype = y0.actions.dtype
+    t0 = jnp.asarray(t0, dtype)
+    t1 = jnp.asarray(t1, dtype)
+    if ts is None:
+        ts = jnp.linspace(0.0, 1.0, int(num_saves), dtype=dtype)
+        relative = True
+    else:
+        ts = jnp.asarray(ts, dtype)
+        if ts.ndim != 1:
+            raise ValueError(f"`ts` must be a 1-d array of save times, got {ts.shape}.")
+        relative = False
+    if x_star is None:
+        x_star = nash_equilibrium(game)
+    x_star = jnp.asarray(x_star, dtype)
+    if x_star.shape != game.profile_shape:
+        raise ValueError(
+            f"`x_star` must have the game's profile shape {game.profile_shape}, got "
+            f"{x_star.shape}."
+        )
+    solver = diffrax.Tsit5() if solver is None else solver
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    return _solve(
+        loop,
+        y0,
+        t0,
+        t1,
+        ts,
+        x_star,
+        dt0,
+        solver=solver,
+        rtol=rtol,
+        atol=atol,
+        max_steps=int(max_steps),
+        adjoint=adjoint,
+        throw=throw,
+        relative=relative,
+    )
+
+
+@eqx.filter_jit
+def _solve(
+    loop: ClosedLoop,
+    y0: LoopState,
+    t0,
+    t1,
+    ts,
+    x_star,
+    dt0,
+    *,
+    solver,
+    rtol,
+    atol,
+    max_steps,
+    adjoint,
+    throw,
+    relative,
+) -> Solution:
+    if relative:
+        ts = t0 + ts * (t1 - t0)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(loop.vector_field),
+        solver,
+        t0,
+        t1,
+        dt0,
+        y0,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        max_steps=max_steps,
+        adjoint=adjoint,
+        throw=throw,
+    )
+    return solution_from_states(loop, sol.ts, sol.ys, x_star, sol.result, sol.stats)
+
+
+def solution_from_states(loop: ClosedLoop, ts, ys: LoopState, x_star, result, stats) -> Solution:
+    """Package saved `LoopState`s (leading time axis) as a `Solution`."""
+    game = loop.game
+    n_agents = game.num_agents
+
+    def profile(padded):
+        return game.to_profile(game.padded_to_flat(padded))
+
+    def per_time(y: LoopState):
+        derivs = jnp.moveaxis(y.derivatives, 1, 0)
+        est = None
+        if y.estimates is not None:
+            est = loop.stacked_predictions(y).reshape((n_agents,) + game.profile_shape)
+        x = profile(y.actions)
+        return dict(
+            actions=x,
+            derivatives=jax.vmap(profile)(derivs),
+            predictions=profile(loop.predictions(y)),
+            estimates=est,
+            disturbance=profile(loop.disturbance(y)),
+            disturbance_estimate=profile(loop.disturbance_estimate(y)),
+            ne_error=jnp.linalg.norm(game.to_flat(x - x_star)),
+            consensus_error=loop.consensus_error(y),
+        )
+
+    out = jax.vmap(per_time)(ys)
+    return Solution(
+        ts=ts,
+        observer=ys.observer,
+        exosystem=ys.exosystem,
+        x_star=x_star,
+        result=result,
+        stats=stats,
+        **out,
+    )
