@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._custom_types import Array, ArrayLike, Float
+from ._custom_types import Array, Float
 from ._disturbance import Exosystem, observer_gain
 
 
@@ -18,6 +18,14 @@ def _per_agent(value: Any, is_single) -> Optional[list]:
     if value is None or is_single(value):
         return None
     return list(value)
+
+
+def _ndim(value) -> int:
+    """`np.ndim`, or -1 for a ragged sequence (per-agent matrices of different sizes)."""
+    try:
+        return np.ndim(value)
+    except ValueError:
+        return -1
 
 
 def _is_traced(x) -> bool:
@@ -73,7 +81,8 @@ class Agents(eqx.Module):
     - `coefficients`: $c_1, \\dots, c_{r-1}$ for any order, with $c_{r-1} > 0$ and
       $c_{r-1}s^{r-1} + \\dots + c_1 s + 1$ Hurwitz (default $(s + 1)^{r-1}$).
     - `disturbance`: an `Exosystem` $(S_i, D_i)$ or `None` (no disturbance).
-    - `observer_poles`: the spectrum of $S_i - K_i D_i$ (default all $-1$).
+    - `observer_poles`: the spectrum of $S_i - K_i D_i$ (default all $-1$; no gain is
+      designed without internal model unless poles or `K` are given).
     - `K`: the observer gain $K_i$ of shape `(q_i, n_i)`, instead of `observer_poles`.
     - `internal_model`: `False` gives the paper's gradient-play baselines (no $\\xi_i$).
     """
@@ -109,7 +118,7 @@ class Agents(eqx.Module):
             "observer_poles": _per_agent(
                 observer_poles, lambda v: all(np.ndim(p) == 0 for p in v)
             ),
-            "K": _per_agent(K, lambda v: np.ndim(v) == 2),
+            "K": _per_agent(K, lambda v: _ndim(v) == 2),
         }
         lengths = {name: len(v) for name, v in lists.items() if v is not None}
         if len(set(lengths.values())) > 1:
@@ -178,6 +187,9 @@ class Agents(eqx.Module):
                     )
                 if internal_model and not _is_traced((Ki, exo)):
                     _check_observer(exo, Ki, where)
+            elif not internal_model and poles is None:
+                # Gradient play has no observer, so there is no gain to design.
+                Ki = jnp.zeros((exo.state_size, exo.output_size))
             else:
                 if poles is None:
                     poles = -np.ones(exo.state_size)

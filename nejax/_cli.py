@@ -1,8 +1,8 @@
 """The `nejax` command: `nejax reproduce`, `nejax montecarlo`, `nejax tune`, `nejax quickstart`."""
 
 import argparse
-import sys
 from collections.abc import Sequence
+import sys
 from typing import Optional
 
 
@@ -81,6 +81,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-n", type=int, default=1000, help="number of trajectories")
     p.add_argument("--out", default="results/montecarlo")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--spread",
+        type=float,
+        default=0.2,
+        help="W is the box w0 +- spread (|w0| + 0.1 max|w0|) around the scenario's w0",
+    )
+    p.add_argument("--t1", type=float, default=None, help="horizon (default: scenario's)")
+    p.add_argument("--num-saves", type=int, default=None)
+    p.add_argument("--tol", type=float, default=1e-3, help="NE-error settling tolerance")
+    p.add_argument(
+        "--method", default="auto", choices=("auto", "linear", "vmap", "batched")
+    )
+    p.add_argument("--chunk-size", type=int, default=None)
+    p.add_argument("--checkpoint", default=None, help="folder to resume from")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_montecarlo)
 
     p = sub.add_parser("tune", help="tune observer and prediction gains by gradient descent")
@@ -88,6 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--out", default="results/tune")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lr", type=float, default=0.1, help="Adam learning rate")
+    p.add_argument("--batch-size", type=int, default=8, help="w(0) per step")
+    p.add_argument("--validation-size", type=int, default=32, help="held-out w(0)")
+    p.add_argument("--t1", type=float, default=None, help="tuning horizon")
     p.set_defaults(func=_tune)
     return parser
 

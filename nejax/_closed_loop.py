@@ -316,18 +316,23 @@ class ClosedLoop(eqx.Module):
 
     def equilibrium(self, x_star: ArrayLike) -> LoopState:
         """The equilibrium with $w = 0$: $x = x^*$, derivatives 0, estimates
-        $1_N \\otimes x^*$, $\\xi = 0$."""
+        $1_N \\otimes x^*$, and $\\xi_i = -K_i v_i^{r-1}$ so that the observer error
+        $\\rho$ is zero (this is $\\xi_i = -K_i x_i^*$ for order-1 agents, whose top
+        state is the action itself, and $\\xi_i = 0$ otherwise)."""
         game = self.game
         flat = game.to_flat(jnp.asarray(x_star))
         est = None
         if self.graph is not None:
             est = jnp.broadcast_to(flat, (game.num_agents, game.num_actions))
         state = self.initial_state(x_star)
+        if self.agents.internal_model:
+            # With w = 0 and xi = 0, observer_error is -K v^{r-1}.
+            state = eqx.tree_at(lambda s: s.observer, state, self.observer_error(state))
         return eqx.tree_at(lambda s: s.estimates, state, est, is_leaf=lambda x: x is None)
 
 
 def _check_finite(name: str, value: Array) -> None:
     if isinstance(value, jax.core.Tracer):
         return
-    if not bool(jnp.all(jnp.isfinite(value))):
+    if not np.all(np.isfinite(np.asarray(value))):  # numpy: no tracer inside a jit trace
         raise ValueError(f"`{name}` holds NaN or inf; initial conditions must be finite.")

@@ -2,8 +2,9 @@
 
 from typing import Union
 
-import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
+import numpy as np
+
 
 RealScalarLike = Union[float, int, np.floating, np.integer, Float[ArrayLike, ""]]
 Profile = Float[Array, "..."]

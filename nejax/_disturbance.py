@@ -6,6 +6,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.linalg
 
 from ._custom_types import Array, ArrayLike, Float
 
@@ -127,9 +128,11 @@ def observer_gain(exosystem: Exosystem, poles: ArrayLike) -> Float[Array, "q dim
     With a real target $\\Lambda$ of spectrum `poles` and a fixed $G$ of shape
     `(q, dim)`, $T$ solves $T S - \\Lambda T = G D$ and $K = T^{-1} G$, so that
     $S - K D = T^{-1} \\Lambda T$. For one output $\\Lambda$ is the companion matrix of
-    the pole polynomial (K is then unique); for several outputs $\\Lambda$ is diagonal
-    in real form and $G$ cycles through the outputs, which gives $K = -\\mathrm{diag}(p)$
-    for a constant disturbance. Differentiable in `poles`.
+    the pole polynomial (K is then unique); for several outputs the poles (conjugate
+    pairs together) are spread over the outputs, about `q / dim` each, $\\Lambda$ is
+    block diagonal with one companion block per output and $G$ drives each block
+    through its output, which gives $K = -\\mathrm{diag}(p)$ for a constant
+    disturbance. Differentiable in `poles`.
 
     **Arguments:**
 
@@ -161,61 +164,96 @@ def observer_gain(exosystem: Exosystem, poles: ArrayLike) -> Float[Array, "q dim
             np.sort_complex(p), np.sort_complex(p.conj()), atol=1e-12
         ):
             raise ValueError(f"Complex `poles` must come in conjugate pairs, got {p}.")
+    if not concrete and dim > 1 and jnp.iscomplexobj(poles):
+        raise ValueError(
+            "Complex `poles` under `jit`/`grad`/`vmap` with several outputs "
+            f"(dim = {dim}): their conjugate pairing must be known at trace time. "
+            "Pass concrete poles, real poles, or the gain `K` directly."
+        )
+    # Concrete inputs (the common case: building `Agents`) are solved in numpy, which
+    # saves compiling a dozen small XLA ops per exosystem size; traced ones in jnp.
+    numeric = concrete and not any(isinstance(a, jax.core.Tracer) for a in (S, D))
+    xp = np if numeric else jnp
+    dtype = S.dtype
+    P, Sx, Dx = (np.asarray(a) for a in (poles, S, D)) if numeric else (poles, S, D)
     if dim == 1:
-        lam, G = _companion(poles, S.dtype)
+        lam, G = _companion(P, dtype, xp)
     else:
-        lam, G = _modal(poles, dim, S.dtype)
+        lam, G = _modal(P, dim, dtype, xp)
     # Solve T S - Lam T = G D for T, via vec(T S) = (S^T (x) I) vec(T).
-    eye = jnp.eye(q, dtype=S.dtype)
-    op = jnp.kron(S.T, eye) - jnp.kron(eye, lam)
-    T = jnp.linalg.solve(op, (G @ D).T.reshape(-1)).reshape(q, q).T
-    K = jnp.linalg.solve(T, G)
-    if concrete:
-        got = np.sort_complex(np.linalg.eigvals(np.asarray(S - K @ D)))
+    eye = xp.eye(q, dtype=dtype)
+    op = xp.kron(Sx.T, eye) - xp.kron(eye, lam)
+    try:
+        T = xp.linalg.solve(op, (G @ Dx).T.reshape(-1)).reshape(q, q).T
+        K = xp.linalg.solve(T, G)
+    except np.linalg.LinAlgError:  # numpy only; jnp returns non-finite values
+        K = np.full((q, dim), np.nan)
+    K = jnp.asarray(K, dtype)
+    if concrete and not any(isinstance(a, jax.core.Tracer) for a in (S, D)):
+        closed = np.asarray(S) - np.asarray(K) @ np.asarray(D)
         want = np.sort_complex(np.asarray(poles, complex))
-        err = np.max(np.abs(got - want)) if np.all(np.isfinite(got)) else np.inf
-        if not err <= 1e-6 * max(1.0, np.abs(want).max()) or not np.all(np.isfinite(K)):
+        if np.all(np.isfinite(closed)):
+            got = np.sort_complex(np.linalg.eigvals(closed))
+            # Compare characteristic polynomials: repeated poles make S - K D
+            # defective, and its eigenvalues are then accurate to eps^(1/multiplicity).
+            want_poly = np.real(np.poly(want))
+            err = np.max(np.abs(np.poly(closed) - want_poly)) / np.abs(want_poly).max()
+        else:
+            got, err = "non-finite values: T is singular", np.inf
+        if not err <= 1e-8 or not np.all(np.isfinite(K)):
             raise ValueError(
                 f"Pole placement for `poles`={np.asarray(poles)} failed (eigenvalues "
-                f"reached {got}). With several outputs, repeat a pole at most `dim` "
-                "times, or pass the gain `K` directly."
+                f"reached {got}). With several outputs the poles are spread over the "
+                "outputs, about q / dim each, which not every (S, D) can host: try "
+                "other poles, or pass the gain `K` directly."
             )
     return K
 
 
-def _companion(poles: Array, dtype) -> tuple[Array, Array]:
+def _companion(poles: Array, dtype, xp=jnp) -> tuple[Array, Array]:
     q = poles.shape[0]
-    coeffs = jnp.real(jnp.poly(poles)).astype(dtype)  # [1, a_{q-1}, ..., a_0]
-    lam = jnp.zeros((q, q), dtype).at[:-1, 1:].set(jnp.eye(q - 1, dtype=dtype))
-    lam = lam.at[-1, :].set(-coeffs[1:][::-1])
-    G = jnp.zeros((q, 1), dtype).at[-1, 0].set(1.0)
-    return lam, G
+    coeffs = xp.real(xp.poly(poles)).astype(dtype)  # [1, a_{q-1}, ..., a_0]
+    shift = xp.concatenate(
+        [xp.zeros((q - 1, 1), dtype), xp.eye(q - 1, dtype=dtype)], axis=1
+    )
+    lam = xp.concatenate([shift, -coeffs[1:][::-1][None, :]], axis=0)
+    G = np.zeros((q, 1))
+    G[-1, 0] = 1.0
+    return lam, xp.asarray(G, dtype)
 
 
-def _modal(poles: Array, dim: int, dtype) -> tuple[Array, Array]:
+def _modal(poles: Array, dim: int, dtype, xp=jnp) -> tuple[Array, Array]:
     q = poles.shape[0]
-    poles = jnp.asarray(poles)
-    lam = jnp.zeros((q, q), dtype)
-    G = np.zeros((q, dim))
-    is_complex = jnp.iscomplexobj(poles)
+    is_complex = xp.iscomplexobj(poles)
     if is_complex and not isinstance(poles, jax.core.Tracer):
-        poles = jnp.asarray(np.sort_complex(np.asarray(poles)))
-    k, row = 0, 0
+        # Sorted so that each conjugate pair is adjacent.
+        p = np.asarray(poles)
+        poles = xp.asarray(p[np.lexsort((p.imag, np.abs(p.imag), p.real))])
+    # Units: a real pole or a conjugate pair (kept together), spread over the outputs,
+    # pairs first, so that each output hosts about q / dim modes: a pair takes two
+    # modes of one output, which per-component exosystems (one block per output) need.
+    units, k = [], 0
     while k < q:
-        p = poles[k]
-        pairs = is_complex and not isinstance(p, jax.core.Tracer) and abs(
-            complex(p).imag
-        ) > 0
-        if pairs:
-            a, b = jnp.real(p), jnp.abs(jnp.imag(p))
-            lam = lam.at[k, k].set(a).at[k + 1, k + 1].set(a)
-            lam = lam.at[k, k + 1].set(b).at[k + 1, k].set(-b)
-            G[k, row % dim] = 1.0
-            G[k + 1, row % dim] = 1.0
-            k += 2
-        else:
-            lam = lam.at[k, k].set(jnp.real(p).astype(dtype))
-            G[k, row % dim] = 1.0
-            k += 1
-        row += 1
-    return lam, jnp.asarray(G, dtype)
+        pair = is_complex and abs(complex(poles[k]).imag) > 0
+        units.append(list(range(k, k + (2 if pair else 1))))
+        k += len(units[-1])
+    units.sort(key=len, reverse=True)
+    capacity = [q // dim + (j < q % dim) for j in range(dim)]
+    groups = [[] for _ in range(dim)]
+    for unit in units:
+        j = int(np.argmax(capacity))
+        groups[j] += unit
+        capacity[j] -= len(unit)
+    # One companion block per output, driven through that output (repeated poles of
+    # one output are then placeable too).
+    blocks = []
+    G = np.zeros((q, dim))
+    k = 0
+    for j, idx in enumerate(groups):
+        if not idx:
+            continue
+        blocks.append(_companion(poles[np.asarray(idx)], dtype, xp)[0])
+        k += len(idx)
+        G[k - 1, j] = 1.0
+    block_diag = scipy.linalg.block_diag if xp is np else jax.scipy.linalg.block_diag
+    return block_diag(*blocks), xp.asarray(G, dtype)

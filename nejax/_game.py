@@ -9,7 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._custom_types import Array, ArrayLike, FlatProfile, PaddedActions, Profile, Stacked
+from ._custom_types import (
+    Array,
+    ArrayLike,
+    FlatProfile,
+    PaddedActions,
+    Profile,
+    Stacked,
+)
 
 
 class NashEquilibriumError(RuntimeError):
@@ -250,12 +257,13 @@ def extended_pseudo_gradient(game: Game, estimates: Array) -> Profile:
     **Returns:** $\\mathbf{F}(\\mathbf{x})$, of the game's profile shape. It satisfies
     $\\mathbf{F}(1_N \\otimes x) = F(x)$.
     """
-    stacked = game.to_flat(jnp.asarray(estimates))
-    if stacked.shape != (game.num_agents, game.num_actions):
+    estimates = jnp.asarray(estimates)
+    if estimates.shape != (game.num_agents,) + game.profile_shape:
         raise ValueError(
             f"`estimates` must have shape {(game.num_agents,) + game.profile_shape}, "
             f"got {jnp.shape(estimates)}."
         )
+    stacked = game.to_flat(estimates)
     return game.to_profile(game.padded_to_flat(own_gradients(game, stacked)))
 
 

@@ -190,7 +190,8 @@ def _check_adjacency(a: np.ndarray) -> None:
 def laplacian(graph: Graph) -> Float[Array, "nodes nodes"]:
     """$L = \\mathrm{diag}(A 1) - A$."""
     a = graph.adjacency
-    return jnp.eye(a.shape[-1]) * jnp.sum(a, axis=-1, keepdims=True) - a
+    diag = jnp.arange(a.shape[-1])
+    return (-a).at[..., diag, diag].add(jnp.sum(a, axis=-1))
 
 
 def algebraic_connectivity(graph: Graph) -> Float[Array, ""]:
@@ -223,6 +224,7 @@ def apply_laplacian(graph: Graph, values: Float[Array, "nodes ..."]) -> Array:
     Dense matrix product for small or dense graphs, a segment sum over the edge list
     otherwise (no $O(N^2)$ step for a sparse graph).
     """
+    values = jnp.asarray(values)
     n = graph.num_nodes
     num_edges = graph.senders.shape[-1]
     if n <= 32 or num_edges * 4 >= n * n:

@@ -6,13 +6,20 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._agent import Agents
 from ._closed_loop import ClosedLoop, LoopState
 from ._custom_types import ArrayLike, RealScalarLike
-from ._game import Game, nash_equilibrium
+from ._game import cost_values, Game, nash_equilibrium, pseudo_gradient
 from ._graph import Graph
-from ._solution import Solution
+from ._solution import (
+    OUTCOME_DIVERGED,
+    OUTCOME_LEFT_DOMAIN,
+    OUTCOME_SOLVER,
+    OUTCOME_SUCCESSFUL,
+    Solution,
+)
 
 
 def simulate(
@@ -37,6 +44,7 @@ def simulate(
     x_star: Optional[ArrayLike] = None,
     adjoint: Optional[diffrax.AbstractAdjoint] = None,
     throw: bool = True,
+    divergence_bound: Optional[float] = 1e6,
 ) -> Solution:
     """Simulate the closed loop of `game` and `agents` from $t_0$ to $t_1$.
 
@@ -60,6 +68,13 @@ def simulate(
       `diffrax.RecursiveCheckpointAdjoint()`: exact gradients of the discretised solve).
     - `throw`: raise on solver failure; `False` reports it in `Solution.result`, which
       is what a `vmap`-ped batch wants.
+    - `divergence_bound`: the solve stops early, with `Solution.status` `"diverged"`,
+      once a state exceeds `divergence_bound * (1 + max|y(0)| + max|x*|)` in absolute
+      value or turns non-finite; it also stops, with status `"left_domain"`, once a
+      cost is NaN or inf at the actions (a cost marks its domain that way, e.g.
+      `jnp.where(P0 - jnp.sum(x) > 0, J, jnp.nan)`). Saves after the stop are `inf`,
+      and in a `vmap`-ped batch only that element is marked. `None` turns both checks
+      off. Neither raises, whatever `throw` says.
 
     **Returns:** a `Solution`. Compiled once per game, agents structure, graph
     structure and solver; `jax.jit`, `jax.vmap` (over `w0`, `x0`, graphs) and
@@ -68,6 +83,7 @@ def simulate(
     loop = ClosedLoop(game, agents, graph)
     y0 = loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0, w0=w0)
     dtype = y0.actions.dtype
+    _check_costs_at(game, game.to_profile(game.padded_to_flat(y0.actions)))
     t0 = jnp.asarray(t0, dtype)
     t1 = jnp.asarray(t1, dtype)
     if ts is None:
@@ -103,7 +119,27 @@ def simulate(
         adjoint=adjoint,
         throw=throw,
         relative=relative,
+        divergence_bound=divergence_bound,
     )
+
+
+@eqx.filter_jit
+def _costs_and_gradient(game: Game, x):
+    return cost_values(game, x), pseudo_gradient(game, x)
+
+
+def _check_costs_at(game: Game, x) -> None:
+    """Raise if a cost or its gradient is not finite at the concrete initial actions."""
+    if isinstance(x, jax.core.Tracer):
+        return
+    values, grads = (np.asarray(a) for a in _costs_and_gradient(game, x))
+    if not (np.all(np.isfinite(values)) and np.all(np.isfinite(grads))):
+        bad = np.nonzero(~np.isfinite(values))[0].tolist()
+        raise ValueError(
+            f"`x0`: the costs or their gradients are not finite at the initial actions "
+            f"(cost values {values}; agents {bad} non-finite); start inside the "
+            "cost's domain."
+        )
 
 
 @eqx.filter_jit
@@ -123,9 +159,28 @@ def _solve(
     adjoint,
     throw,
     relative,
+    divergence_bound,
 ) -> Solution:
     if relative:
         ts = t0 + ts * (t1 - t0)
+    event = None
+    if divergence_bound is not None:
+        game = loop.game
+        leaves = jax.tree_util.tree_leaves(y0)
+        scale = 1.0 + jnp.max(jnp.stack([jnp.max(jnp.abs(v), initial=0.0) for v in leaves]))
+        bound = divergence_bound * (scale + jnp.max(jnp.abs(x_star)))
+
+        def left_domain(t, y, args, **kwargs):
+            x = game.to_profile(game.padded_to_flat(y.actions))
+            return ~jnp.all(jnp.isfinite(cost_values(game, x)))
+
+        def diverged(t, y, args, **kwargs):
+            size = jnp.stack(
+                [jnp.max(jnp.abs(v), initial=0.0) for v in jax.tree_util.tree_leaves(y)]
+            )
+            return ~jnp.all(size <= bound)
+
+        event = diffrax.Event((left_domain, diverged))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(loop.vector_field),
         solver,
@@ -138,11 +193,22 @@ def _solve(
         max_steps=max_steps,
         adjoint=adjoint,
         throw=throw,
+        event=event,
     )
-    return solution_from_states(loop, sol.ts, sol.ys, x_star, sol.result, sol.stats)
+    ok = sol.result == diffrax.RESULTS.successful
+    outcome = jnp.where(ok, OUTCOME_SUCCESSFUL, OUTCOME_SOLVER)
+    if event is not None:
+        domain_hit, diverged_hit = sol.event_mask
+        outcome = jnp.where(diverged_hit, OUTCOME_DIVERGED, outcome)
+        outcome = jnp.where(domain_hit, OUTCOME_LEFT_DOMAIN, outcome)
+    return solution_from_states(
+        loop, sol.ts, sol.ys, x_star, sol.result, sol.stats, outcome=outcome
+    )
 
 
-def solution_from_states(loop: ClosedLoop, ts, ys: LoopState, x_star, result, stats) -> Solution:
+def solution_from_states(
+    loop: ClosedLoop, ts, ys: LoopState, x_star, result, stats, *, outcome=None
+) -> Solution:
     """Package saved `LoopState`s (leading time axis) as a `Solution`."""
     game = loop.game
     n_agents = game.num_agents
@@ -175,5 +241,6 @@ def solution_from_states(loop: ClosedLoop, ts, ys: LoopState, x_star, result, st
         x_star=x_star,
         result=result,
         stats=stats,
+        outcome=outcome,
         **out,
     )

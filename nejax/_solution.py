@@ -14,6 +14,18 @@ STATUS_NAMES = {
 }
 
 
+OUTCOME_SUCCESSFUL = 0
+OUTCOME_SOLVER = 1
+OUTCOME_LEFT_DOMAIN = 2
+OUTCOME_DIVERGED = 3
+OUTCOME_NAMES = {
+    OUTCOME_SUCCESSFUL: "successful",
+    OUTCOME_LEFT_DOMAIN: "left_domain",
+    OUTCOME_DIVERGED: "diverged",
+}
+"""`Solution.outcome` codes; `OUTCOME_SOLVER` defers to diffrax's `result` name."""
+
+
 def status_name(result: Any) -> str:
     """A readable name for a (single) `diffrax.RESULTS` value."""
     code = int(np.asarray(result._value if hasattr(result, "_value") else result))
@@ -38,6 +50,11 @@ class Solution(eqx.Module):
     - `result`: diffrax's `RESULTS` code; `succeeded` is `result == successful`
       (per element when `vmap`-ped); `status` names it.
     - `stats`: diffrax's statistics (steps taken, rejected, ...).
+    - `outcome`: nejax's verdict per element (`None` when not computed): 0 successful,
+      1 a solver failure named by `result` (e.g. `"max_steps_reached"`), 2 the
+      trajectory left the cost's domain (a cost turned NaN/inf at the actions), 3 it
+      diverged (a state grew past `simulate`'s `divergence_bound` or became
+      non-finite). `status` names it.
     """
 
     ts: Float[Array, " times"]
@@ -54,6 +71,7 @@ class Solution(eqx.Module):
     x_star: Array
     result: diffrax.RESULTS
     stats: dict
+    outcome: Optional[Array] = None
 
     @property
     def succeeded(self) -> Array:
@@ -61,11 +79,20 @@ class Solution(eqx.Module):
 
     @property
     def status(self) -> Any:
-        """`"successful"`, `"max_steps_reached"`, ...; an array of names for a batch."""
+        """`"successful"`, `"max_steps_reached"`, `"left_domain"`, `"diverged"`, ...;
+        an array of names for a batch."""
         codes = np.asarray(self.result._value)
+        if self.outcome is None:
+            outcome = np.full(codes.shape, OUTCOME_SOLVER)
+        else:
+            outcome = np.broadcast_to(np.asarray(self.outcome), codes.shape)
+
+        def name(code, out):
+            return OUTCOME_NAMES.get(int(out)) or status_name(code)
+
         if codes.ndim == 0:
-            return status_name(codes)
-        return np.vectorize(status_name, otypes=[object])(codes)
+            return name(codes, outcome)
+        return np.vectorize(name, otypes=[object])(codes, outcome)
 
     @property
     def final_ne_error(self) -> Array:

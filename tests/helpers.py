@@ -21,6 +21,26 @@ def sensor_cost():
     r = jnp.array([[2.0, -2.0], [-2.0, -2.0], [-4.0, 2.0], [2.0, -4.0], [3.0, 3.0]])
 
     def cost(i, x):
-        return x[i] @ x[i] + x[i] @ r[i] + jnp.sum((x[i] - x) ** 2)
+        return x[i] @ x[i] + x[i] @ r[i] + jnp.sum((x[i][None, :] - x) ** 2)
 
     return cost
+
+
+def quadratic_game(Q, r, action_sizes=None):
+    """The quadratic game with pseudo-gradient $F(x) = Q x + r$ (flat profile), as a
+    sequence of costs; `Q`'s diagonal blocks must be symmetric. Its NE is
+    $-Q^{-1} r$."""
+    import nejax as nx
+
+    Q, r = jnp.asarray(Q), jnp.asarray(r)
+    sizes = (1,) * Q.shape[0] if action_sizes is None else tuple(action_sizes)
+    offsets = np.cumsum((0,) + sizes[:-1])
+
+    def make(o, s):
+        def cost(x):
+            xi = x[o : o + s]
+            return xi @ (Q[o : o + s] @ x) - 0.5 * xi @ Q[o : o + s, o : o + s] @ xi + r[o : o + s] @ xi
+
+        return cost
+
+    return nx.Game([make(int(o), s) for o, s in zip(offsets, sizes)], action_sizes=sizes)

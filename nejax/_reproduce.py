@@ -1,0 +1,260 @@
+"""`nejax reproduce`: every comparison of the paper's Section VI, figures and numbers."""
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+from typing import Any, Optional
+
+import numpy as np
+
+
+FIGURE_TITLES = {
+    "sensor_velocity_full": "Velocity-actuated robots, full information (AgentFullInfo vs GradDyn)",
+    "sensor_velocity_partial": "Velocity-actuated robots, partial information (AgentPartialInfo vs GradDynPartialInfo)",
+    "sensor_force_full": "Force-actuated robots, full information (doubleIntDynDist)",
+    "sensor_force_partial": "Force-actuated robots, partial information (doubleIntDynDistPart)",
+    "osnr_full": "OSNR game, full information: GradDyn vs AgentFullInfo",
+    "osnr_partial": "OSNR game, partial information over G_c: GradDynPartialInfo vs AgentPartialInfo",
+}
+
+# The paper's qualitative claims, as thresholds on the measured numbers.
+SENSOR_OFFSET_MIN = 0.1  # gradient play's closed-form offset is sqrt(5) * 0.25 = 0.559
+CONVERGED = 1e-3
+OSNR_FLUCTUATION_MIN = 1e-3
+OSNR_IM_FLUCTUATION_MAX = 1e-6
+
+
+def _record(sol, t1: float) -> dict[str, Any]:
+    from ._scenarios import tail_fluctuation
+
+    actions = np.asarray(sol.actions)
+    finite = bool(np.all(np.isfinite(actions)))
+    return {
+        "t1": float(t1),
+        "final_actions": actions[-1].tolist(),
+        "final_ne_error": float(np.asarray(sol.ne_error)[-1]),
+        "tail_fluctuation": tail_fluctuation(actions) if finite else float("nan"),
+        "status": str(sol.status) if finite else f"{sol.status} (non-finite actions)",
+    }
+
+
+def _checks(name: str, runs: dict[str, dict]) -> list[tuple[str, bool]]:
+    gp, im = runs["gradient_play"], runs["internal_model"]
+    out = []
+    if name.startswith("sensor"):
+        out.append(
+            (
+                f"gradient play keeps an offset: final NE error {gp['final_ne_error']:.3g} "
+                f"> {SENSOR_OFFSET_MIN}",
+                gp["final_ne_error"] > SENSOR_OFFSET_MIN,
+            )
+        )
+        free = runs["disturbance_free"]
+        out.append(
+            (
+                f"disturbance-free gradient play reaches the NE: "
+                f"{free['final_ne_error']:.3g} < {CONVERGED}",
+                free["final_ne_error"] < CONVERGED,
+            )
+        )
+    else:
+        out.append(
+            (
+                f"gradient play keeps fluctuating: tail fluctuation "
+                f"{gp['tail_fluctuation']:.3g} > {OSNR_FLUCTUATION_MIN}",
+                gp["tail_fluctuation"] > OSNR_FLUCTUATION_MIN,
+            )
+        )
+        out.append(
+            (
+                f"internal model stops fluctuating: tail fluctuation "
+                f"{im['tail_fluctuation']:.3g} < {OSNR_IM_FLUCTUATION_MAX}",
+                im["tail_fluctuation"] < OSNR_IM_FLUCTUATION_MAX,
+            )
+        )
+    out.append(
+        (
+            f"internal model reaches the NE: final NE error {im['final_ne_error']:.3g} "
+            f"< {CONVERGED}",
+            im["final_ne_error"] < CONVERGED,
+        )
+    )
+    return out
+
+
+def _figures(name, scenario, solutions, out: pathlib.Path) -> list[str]:
+    from ._plot import plot_graph, plot_osnr, plot_sensor
+
+    files = []
+    title = FIGURE_TITLES.get(name, name)
+    if name.startswith("osnr"):
+        p = scenario.params
+        fig = plot_osnr(solutions, np.asarray(p["n0"]), np.asarray(p["Gamma"]), title=title)
+    else:
+        fig = plot_sensor(solutions, title=title)
+    fig.savefig(out / f"{name}.png", dpi=110)
+    files.append(f"{name}.png")
+    if scenario.graph is not None:
+        graph_name = "osnr_graph.png" if name.startswith("osnr") else "sensor_graph.png"
+        label = "Random communication graph G_c" if name.startswith("osnr") else "Sensor graph G_c"
+        plot_graph(scenario.graph, title=label).savefig(out / graph_name, dpi=110)
+        files.append(graph_name)
+    return files
+
+
+def run_reproduce(args: argparse.Namespace) -> int:
+    """Run `nejax reproduce`: simulate the chosen scenarios, write figures,
+    `summary.json` and `REPORT.md` into `args.out`.
+
+    **Returns:** 0 when every scenario ran and matched the paper's qualitative
+    claims, 1 otherwise (2 for an unknown scenario name).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from . import __version__
+    from ._scenarios import get, NAMES
+
+    start = time.perf_counter()
+    names = list(NAMES) if not args.only else list(dict.fromkeys(args.only))
+    unknown = [n for n in names if n not in NAMES]
+    if unknown:
+        print(
+            f"nejax reproduce: unknown scenario(s) {', '.join(unknown)}; choose from "
+            f"{', '.join(NAMES)}.",
+            file=sys.stderr,
+        )
+        return 2
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, Any] = {"nejax_version": __version__, "scenarios": {}}
+    report: dict[str, dict] = {}
+    failures: list[str] = []
+    for k, name in enumerate(names, 1):
+        print(f"[{k}/{len(names)}] {name}", flush=True)
+        t_start = time.perf_counter()
+        try:
+            scenario = get(name)
+            solutions, runs = {}, {}
+            for scheme in scenario.schemes:
+                t = time.perf_counter()
+                sol = scenario.simulate(scheme)
+                runs[scheme] = _record(sol, scenario.t1)
+                solutions[scheme] = sol
+                r = runs[scheme]
+                print(
+                    f"    {scheme:<17} {r['status']:<12} final NE error "
+                    f"{r['final_ne_error']:.2e}  tail fluctuation "
+                    f"{r['tail_fluctuation']:.2e}  ({time.perf_counter() - t:.1f} s)",
+                    flush=True,
+                )
+                if r["status"] != "successful":
+                    failures.append(f"{name}/{scheme}: solver status {r['status']}")
+            graph = None
+            if scenario.graph is not None:
+                graph = {
+                    "adjacency": np.asarray(scenario.graph.adjacency).tolist(),
+                    "lambda2": float(np.asarray(scenario.graph.lambda2)),
+                }
+            summary["scenarios"][name] = {
+                "params": scenario.params,
+                "ne": np.asarray(scenario.x_star).tolist(),
+                "graph": graph,
+                "runs": runs,
+            }
+            checks = _checks(name, runs)
+            failures += [f"{name}: check failed: {text}" for text, ok in checks if not ok]
+            files = _figures(name, scenario, solutions, out)
+            extra = {}
+            if name.startswith("osnr"):
+                extra["max_total_power"] = {
+                    s: float(np.max(np.sum(np.asarray(sol.actions), axis=(1, 2))))
+                    for s, sol in solutions.items()
+                }
+                if scenario.graph is not None:
+                    extra["max_estimated_power"] = {
+                        s: float(np.max(np.sum(np.asarray(sol.estimates), axis=(2, 3))))
+                        for s, sol in solutions.items()
+                    }
+            report[name] = dict(
+                checks=checks, files=files, seconds=time.perf_counter() - t_start, **extra
+            )
+            print(f"    figures: {', '.join(files)}", flush=True)
+        except Exception as error:  # noqa: BLE001 - reported, then the exit code says so
+            failures.append(f"{name}: {type(error).__name__}: {error}")
+            print(f"    FAILED: {type(error).__name__}: {error}", file=sys.stderr, flush=True)
+    total = time.perf_counter() - start
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
+    (out / "REPORT.md").write_text(_report_markdown(summary, report, failures, total))
+    print(f"wrote {out / 'summary.json'} and {out / 'REPORT.md'} in {total:.1f} s")
+    if failures:
+        print("nejax reproduce: FAILED:\n  " + "\n  ".join(failures), file=sys.stderr)
+        return 1
+    return 0
+
+
+def _report_markdown(
+    summary: dict, report: dict, failures: list[str], total: Optional[float]
+) -> str:
+    lines = [
+        "# nejax reproduce: Romano & Pavel, Section VI",
+        "",
+        f"nejax {summary['nejax_version']}; wall time {total:.1f} s. "
+        "`final NE error` is $\\|x(t_1) - x^*\\|$; `tail fluctuation` is the largest "
+        "(max - min) of one action over the last 10 % of the run.",
+        "",
+    ]
+    for name, entry in summary["scenarios"].items():
+        rep = report.get(name, {})
+        lines.append(f"## {name}")
+        lines.append("")
+        for f in rep.get("files", []):
+            lines.append(f"![{f}]({f})  [{f}]({f})")
+        lines.append("")
+        if entry["graph"] is not None:
+            lines.append(f"Graph: $\\lambda_2$ = {entry['graph']['lambda2']:.4f}.")
+            lines.append("")
+        lines.append("| scheme | t1 | final NE error | tail fluctuation | status |")
+        lines.append("|---|---|---|---|---|")
+        for scheme, r in entry["runs"].items():
+            lines.append(
+                f"| {scheme} | {r['t1']:g} | {r['final_ne_error']:.3e} | "
+                f"{r['tail_fluctuation']:.3e} | {r['status']} |"
+            )
+        lines.append("")
+        if "max_total_power" in rep:
+            powers = ", ".join(f"{s} {p:.3f}" for s, p in rep["max_total_power"].items())
+            lines.append(
+                f"Largest total power sum_i x_i(t) over the run (mW; P0 = "
+                f"{entry['params']['P0']}): {powers}."
+            )
+            if "max_estimated_power" in rep:
+                powers = ", ".join(
+                    f"{s} {p:.3f}" for s, p in rep["max_estimated_power"].items()
+                )
+                lines.append(
+                    f"Largest total power in any agent's estimate of the profile: {powers}."
+                )
+            over = [s for s, p in rep["max_total_power"].items() if p >= entry["params"]["P0"]]
+            if over:
+                est = rep.get("max_estimated_power", {})
+                inside = est and all(p < entry["params"]["P0"] for p in est.values())
+                lines.append(
+                    f"For {', '.join(over)} the real total power exceeds P0 during the "
+                    "transient, where the cost at the real powers is undefined; the agents "
+                    "evaluate their costs at their estimates only, which "
+                    + ("stay inside the domain." if inside else "do NOT all stay inside it.")
+                )
+            lines.append("")
+        for text, ok in rep.get("checks", []):
+            lines.append(f"- {'PASS' if ok else 'FAIL'}: {text}")
+        lines.append(f"- {rep.get('seconds', float('nan')):.1f} s")
+        lines.append("")
+    if failures:
+        lines.append("## Failures")
+        lines.append("")
+        lines += [f"- {f}" for f in failures]
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,562 @@
+"""The paper's Section VI set-ups: the sensor network and the OSNR game, one call each.
+
+Every scenario is a frozen `Scenario` holding the game, the agents of each scheme, the
+communication graph (partial information), the initial conditions, the horizon and
+solver settings, and a `params` dictionary with every number it used. Parameters follow
+`NOTES.md`; the ones the paper does not give are documented in each function.
+"""
+
+from collections.abc import Sequence
+import functools
+from typing import Any, Optional, Union
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._agent import Agents
+from ._custom_types import Array, ArrayLike
+from ._disturbance import bias_and_tones, constant
+from ._game import Game, nash_equilibrium
+from ._graph import Graph
+from ._simulate import simulate
+from ._solution import Solution
+
+
+SCHEMES = ("disturbance_free", "gradient_play", "internal_model")
+"""`disturbance_free`: gradient play with $w(0) = 0$ (the paper's solid lines);
+`gradient_play`: the disturbed baseline without internal model; `internal_model`: the
+paper's agents."""
+
+NAMES = (
+    "sensor_velocity_full",
+    "sensor_velocity_partial",
+    "sensor_force_full",
+    "sensor_force_partial",
+    "osnr_full",
+    "osnr_partial",
+)
+
+SENSOR_REFERENCES = ((2.0, -2.0), (-2.0, -2.0), (-4.0, 2.0), (2.0, -4.0), (3.0, 3.0))
+# The ring 1-2-3-4-5-1 with chords 1-3 and 2-4 (0-based below): lambda_2 = 2. The plain
+# ring (lambda_2 = 0.38 + ..., slowest closed-loop mode -0.067) needs twice the horizon.
+SENSOR_EDGES = ((0, 1), (1, 2), (2, 3), (3, 4), (4, 0), (0, 2), (1, 3))
+# Seed and edge probability of `Graph.random(10, ...)` whose lambda_2 (2.6136) is the
+# closest to the paper's 2.6158 among seeds 0..199 at edge probabilities 0.2..0.35.
+OSNR_GRAPH_SEED = 30
+OSNR_EDGE_PROBABILITY = 0.35
+
+
+class Scenario(eqx.Module):
+    """One of the paper's experiments, ready to simulate.
+
+    - `name`: e.g. `"osnr_partial"`.
+    - `game`: the `Game`; `x_star`: its Nash equilibrium.
+    - `agents`: `{scheme: Agents}` for the schemes in `schemes`
+      (`"disturbance_free"` shares `"gradient_play"`'s agents and runs with $w(0) = 0$).
+    - `graph`: the communication `Graph` (partial information) or `None`.
+    - `x0`, `xi0`, `estimates0`, `w0`: initial conditions (see `nejax.simulate`).
+    - `t1`, `num_saves`, `solver`, `rtol`, `atol`, `divergence_bound`: the solve.
+    - `params`: every number the scenario used, JSON-ready (lists and floats).
+    """
+
+    name: str = eqx.field(static=True)
+    schemes: tuple[str, ...] = eqx.field(static=True)
+    game: Game
+    agents: dict[str, Agents]
+    graph: Optional[Graph]
+    x0: Array
+    xi0: Array
+    estimates0: Optional[Array]
+    w0: Array
+    x_star: Array
+    t1: float = eqx.field(static=True)
+    num_saves: int = eqx.field(static=True)
+    solver: diffrax.AbstractSolver
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    divergence_bound: Optional[float] = eqx.field(static=True)
+    params: dict[str, Any]
+
+    def simulate(self, scheme: str, *, exact_baseline: bool = False, **overrides) -> Solution:
+        """Simulate one scheme.
+
+        **Arguments:**
+
+        - `scheme`: one of `self.schemes`.
+        - `exact_baseline`: by default the gradient-play schemes run the
+          internal-model loop with $K_i = 0$ and $\\xi(0) = 0$. That is gradient play
+          exactly ($\\dot\\xi = S\\xi$ stays 0, so $u = -$feedback, and the observer
+          state, zero in both, enters the step-size control alike), and it shares one
+          compilation with `"internal_model"`. `True` runs `self.agents[scheme]`
+          (`internal_model=False`) instead.
+        - `overrides`: keyword arguments of `nejax.simulate` replacing the scenario's
+          (`t1`, `num_saves`, `w0`, `rtol`, ...).
+
+        **Returns:** the `Solution` (with `throw=False` by default: check `.status`).
+        """
+        if scheme not in self.schemes:
+            raise ValueError(
+                f"`scheme`={scheme!r} is not one of scenario {self.name!r}'s schemes "
+                f"{self.schemes}."
+            )
+        agents, xi0 = self.agents[scheme], self.xi0
+        if scheme != "internal_model" and not exact_baseline:
+            im = self.agents["internal_model"]
+            agents = eqx.tree_at(lambda a: a.K, im, jnp.zeros_like(im.K))
+            xi0 = jnp.zeros_like(xi0)
+        w0 = jnp.zeros_like(self.w0) if scheme == "disturbance_free" else self.w0
+        kwargs = dict(
+            t1=self.t1,
+            graph=self.graph,
+            x0=self.x0,
+            xi0=xi0,
+            estimates0=self.estimates0,
+            w0=w0,
+            num_saves=self.num_saves,
+            solver=self.solver,
+            rtol=self.rtol,
+            atol=self.atol,
+            x_star=self.x_star,
+            divergence_bound=self.divergence_bound,
+            throw=False,
+        )
+        kwargs.update(overrides)
+        return simulate(self.game, agents, **kwargs)
+
+
+def tail_fluctuation(actions: ArrayLike, fraction: float = 0.1) -> float:
+    """$\\max_i (\\max - \\min)$ of the actions over the last `fraction` of the saves.
+
+    **Arguments:**
+
+    - `actions`: shape `(T, ...)`, e.g. `Solution.actions`.
+    - `fraction`: the share of the saves at the end to look at.
+
+    **Returns:** the largest peak-to-peak swing of one action component, a float.
+    """
+    a = np.asarray(actions)
+    if a.ndim < 1 or a.shape[0] < 2:
+        raise ValueError(f"`actions` needs a leading time axis of length >= 2, got {a.shape}.")
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"`fraction` must lie in (0, 1], got {fraction}.")
+    tail = a[-max(2, int(round(fraction * a.shape[0]))) :]
+    tail = tail.reshape(tail.shape[0], -1)
+    return float(np.max(tail.max(axis=0) - tail.min(axis=0)))
+
+
+def _information(information: str) -> bool:
+    if information not in ("full", "partial"):
+        raise ValueError(
+            f"`information` must be 'full' or 'partial', got {information!r}."
+        )
+    return information == "partial"
+
+
+def _key(x) -> Any:
+    """A hashable copy of an array-like (nested tuples of floats)."""
+    a = np.asarray(x, float)
+    return float(a) if a.ndim == 0 else tuple(_key(row) for row in a)
+
+
+def _tolist(x) -> Any:
+    return np.asarray(x).tolist()
+
+
+def _initial_observer(agents: Agents, top: Array) -> Array:
+    """$\\xi(0) = -K v^{r-1}(0)$: every agent starts with a zero disturbance estimate."""
+    return -jnp.einsum("nqm,nm->nq", agents.K, top)
+
+
+def sensor_cost(references: ArrayLike):
+    """The sensor-network cost $J_i(x) = x_i^T x_i + x_i^T r_i + \\sum_j \\|x_i - x_j\\|^2$,
+    vectorised: `cost(i, x)` with `x` of shape `(N, 2)`.
+
+    Equal `references` give the same function object, so their `Game`s compare equal
+    and share compilations."""
+    return _sensor_cost(_key(references))
+
+
+@functools.lru_cache(maxsize=32)
+def _sensor_cost(references: tuple):
+    r = jnp.asarray(references, jnp.result_type(float))
+
+    def cost(i, x):
+        return x[i] @ x[i] + x[i] @ r[i] + jnp.sum((x[i][None, :] - x) ** 2)
+
+    return cost
+
+
+def sensor_network(
+    order: int = 1,
+    information: str = "full",
+    *,
+    references: ArrayLike = SENSOR_REFERENCES,
+    disturbance: ArrayLike = (0.5, 0.0),
+    b: float = 1.0,
+    observer_poles: Sequence[float] = (-2.0, -2.0),
+    graph: Optional[Graph] = None,
+    x0: Optional[ArrayLike] = None,
+    t1: Optional[float] = None,
+    num_saves: int = 401,
+    solver: Optional[diffrax.AbstractSolver] = None,
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
+) -> Scenario:
+    """Five robots in the plane (paper Section VI-B), velocity- or force-actuated.
+
+    Cost $J_i(x) = x_i^T x_i + x_i^T r_i + \\sum_j \\|x_i - x_j\\|^2$ with the paper's
+    $r_i$; constant disturbance $d_i = (0.5, 0)$ ($S_i = 0$, $D_i = I_2$, $w_i(0) = d_i$).
+
+    **Arguments:**
+
+    - `order`: 1 (velocity-actuated robots) or 2 (force-actuated).
+    - `information`: `"full"` or `"partial"` (consensus over `graph`).
+    - `references`: the $r_i$, shape `(N, 2)`.
+    - `disturbance`: the constant $d_i$, shared by all robots.
+    - `b`: the prediction gain of order-2 robots (default 1).
+    - `observer_poles`: $\\sigma(S_i - K_i D_i)$ (default $(-2, -2)$, so $K_i = 2 I$).
+    - `graph`: the partial-information graph (default: the ring 1-2-3-4-5-1 with chords
+      1-3 and 2-4, $\\lambda_2 = 2$; the paper's random graph is not given).
+    - `x0`: initial positions (default $r_i / 2$); velocities, observers
+      ($\\xi(0) = -K v^{r-1}(0)$, a zero disturbance estimate) and estimates
+      ($1_N \\otimes x(0)$) follow from it.
+    - `t1`: the horizon (default 10 for order 1 and 15 for order 2 in full
+      information, whose slowest modes are $e^{-2t}$ and $e^{-t}$; 120 in partial
+      information, whose slowest mode is $e^{-0.095 t}$ for the default graph).
+    - `num_saves`, `solver` (default `Tsit5`), `rtol`, `atol`: the solve.
+
+    **Returns:** a `Scenario` with schemes `disturbance_free`, `gradient_play`,
+    `internal_model`.
+    """
+    partial = _information(information)
+    if order not in (1, 2):
+        raise ValueError(
+            f"`order` must be 1 (velocity-actuated) or 2 (force-actuated), got {order}."
+        )
+    r = np.asarray(references, float)
+    if r.ndim != 2 or r.shape[1] != 2:
+        raise ValueError(f"`references` must have shape (N, 2), got {r.shape}.")
+    n_agents = r.shape[0]
+    d = np.asarray(disturbance, float)
+    if d.shape != (2,):
+        raise ValueError(f"`disturbance` must be a pair (d_x, d_y), got shape {d.shape}.")
+    game = Game(sensor_cost(r), num_agents=n_agents, dim=2)
+    if partial and graph is None:
+        a = np.zeros((n_agents, n_agents))
+        if n_agents != 5:
+            raise ValueError(
+                f"The default graph has 5 nodes but there are {n_agents} robots; pass "
+                "`graph`."
+            )
+        for i, j in SENSOR_EDGES:
+            a[i, j] = a[j, i] = 1.0
+        graph = Graph(a)
+    if not partial:
+        if graph is not None:
+            raise ValueError(
+                "`graph` is for partial information; pass `information='partial'`."
+            )
+    x0 = jnp.asarray(r / 2 if x0 is None else x0, float)
+    if x0.shape != (n_agents, 2):
+        raise ValueError(f"`x0` must have shape ({n_agents}, 2), got {x0.shape}.")
+    exo = constant(2)
+    extra = {"b": float(b)} if order == 2 else {}
+    im = Agents(order=order, disturbance=exo, observer_poles=list(observer_poles), **extra)
+    # The baseline reuses K (unused without internal model) instead of placing poles.
+    gp = Agents(order=order, disturbance=exo, K=im.K[0], internal_model=False, **extra)
+    agents = {"disturbance_free": gp, "gradient_play": gp, "internal_model": im}
+    im = im.broadcast(n_agents)
+    # Order 2 starts at rest, so v^{r-1}(0) = 0; order 1's top state is x itself.
+    top = x0 if order == 1 else jnp.zeros_like(x0)
+    xi0 = _initial_observer(im, top)
+    w0 = jnp.tile(jnp.asarray(d), (n_agents, 1))
+    if t1 is None:
+        t1 = 120.0 if partial else (10.0 if order == 1 else 15.0)
+    x_star = nash_equilibrium(game)
+    kind = "velocity" if order == 1 else "force"
+    params = {
+        "cost": "J_i(x) = x_i^T x_i + x_i^T r_i + sum_j ||x_i - x_j||^2",
+        "num_agents": n_agents,
+        "references": _tolist(r),
+        "order": order,
+        "information": information,
+        "disturbance": _tolist(d),
+        "S": _tolist(exo.S),
+        "D": _tolist(exo.D),
+        "w0": _tolist(w0),
+        "observer_poles": [float(p) for p in observer_poles],
+        "K": _tolist(im.K[0]),
+        "b": float(b) if order == 2 else None,
+        "graph": None if graph is None else _tolist(graph.adjacency),
+        "x0": _tolist(x0),
+        "xi0": _tolist(xi0),
+        "estimates0": "1_N (x) x0" if partial else None,
+        "t1": float(t1),
+        "num_saves": int(num_saves),
+        "solver": type(solver or diffrax.Tsit5()).__name__,
+        "rtol": rtol,
+        "atol": atol,
+    }
+    return Scenario(
+        name=f"sensor_{kind}_{information}",
+        schemes=SCHEMES,
+        game=game,
+        agents=agents,
+        graph=graph,
+        x0=x0,
+        xi0=xi0,
+        estimates0=jnp.tile(x0[None], (n_agents, 1, 1)) if partial else None,
+        w0=w0,
+        x_star=x_star,
+        t1=float(t1),
+        num_saves=int(num_saves),
+        solver=diffrax.Tsit5() if solver is None else solver,
+        rtol=float(rtol),
+        atol=float(atol),
+        divergence_bound=1e6,
+        params=params,
+    )
+
+
+def osnr_cost(a, b, c, n0, Gamma, P0):
+    """The OSNR cost $J_i(x) = a_i x_i + 1/(P^0 - \\sum_j x_j) - b_i \\ln(1 + c_i x_i /
+    (n_i^0 + \\sum_{j \\neq i} \\Gamma_{ij} x_j))$, vectorised on `x` of shape `(N, 1)`.
+
+    Outside its domain ($\\sum_j x_j < P^0$ and a positive log argument) the cost and its
+    gradient are NaN: `nejax.simulate` reports `"left_domain"` when the actions leave
+    it, and a NaN gradient at an agent's estimates makes the solve fail. Equal parameters give the same function
+    object (shared compilations).
+    """
+    return _osnr_cost(*(_key(v) for v in (a, b, c, n0, Gamma)), float(P0))
+
+
+@functools.lru_cache(maxsize=32)
+def _osnr_cost(a, b, c, n0, Gamma, P0):
+    a, b, c, n0, Gamma = (jnp.asarray(v, jnp.result_type(float)) for v in (a, b, c, n0, Gamma))
+
+    def cost(i, x):
+        x = x[:, 0]
+        slack = P0 - jnp.sum(x)
+        arg = 1.0 + c[i] * x[i] / (n0[i] + Gamma[i] @ x)
+        inside = (slack > 0) & (arg > 0)
+        # Safe `where`s keep the gradient finite inside the domain; the NaN factor
+        # makes both the cost and its gradient NaN outside it (never a silent zero).
+        value = a[i] * x[i] + 1.0 / jnp.where(inside, slack, 1.0) - b[i] * jnp.log(
+            jnp.where(inside, arg, 1.0)
+        )
+        return value * jnp.where(inside, 1.0, jnp.nan)
+
+    return cost
+
+
+def osnr_ratio(x: ArrayLike, n0: ArrayLike, Gamma: ArrayLike) -> Array:
+    """$\\mathrm{OSNR}_i = x_i / (n_i^0 + \\sum_{j \\neq i} \\Gamma_{ij} x_j)$ (linear, not dB)
+    for `x` of shape `(..., N)` or `(..., N, 1)`."""
+    x = jnp.asarray(x)
+    squeeze = x.shape[-1] == 1 and x.ndim >= 2
+    if squeeze:
+        x = x[..., 0]
+    n0 = jnp.reshape(jnp.asarray(n0), (1,) * (x.ndim - 1) + (-1,))
+    return x / (n0 + x @ jnp.asarray(Gamma).T)
+
+
+def osnr(
+    information: str = "full",
+    *,
+    num_channels: int = 10,
+    P0: float = 2.5,
+    a: Optional[ArrayLike] = None,
+    b: Optional[ArrayLike] = None,
+    c: Optional[ArrayLike] = None,
+    n0: Optional[ArrayLike] = None,
+    Gamma: Optional[ArrayLike] = None,
+    modulation: Optional[ArrayLike] = None,
+    omegas: Optional[ArrayLike] = None,
+    observer_poles: Sequence[float] = (-30.0, -31.0, -32.0),
+    graph: Optional[Graph] = None,
+    graph_seed: int = OSNR_GRAPH_SEED,
+    edge_probability: float = OSNR_EDGE_PROBABILITY,
+    x0: Union[None, float, ArrayLike] = None,
+    t1: Optional[float] = None,
+    num_saves: Optional[int] = None,
+    solver: Optional[diffrax.AbstractSolver] = None,
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+) -> Scenario:
+    """Ten channels on one optical link (paper Section VI-A), single integrators.
+
+    Cost: see `osnr_cost`. Defaults are NOTES.md's set, $i = 1..N$, powers in mW and
+    time in units of 100 µs: $P^0 = 2.5$, $a_i = 0.5 + 0.05 i$, $b_i = 1 + 0.1 i$,
+    $c_i = 1$, $n_i^0 = 0.05 + 0.005 i$, $\\Gamma_{ij} = 0.02 + 0.001 |i - j|$
+    ($\\Gamma_{ii} = 0$). Pilot tones $d_i = P^0 [1 + m_i \\sin(\\omega_i t)]$ with
+    $m_i = 0.1 i$, $\\omega_i = 2\\pi i$ ($f_i = 10 i$ kHz): exosystem
+    $S_i = \\mathrm{blkdiag}(0, [[0, \\omega_i], [-\\omega_i, 0]])$, $D_i = [1, 1, 0]$,
+    $w_i(0) = (P^0, 0, P^0 m_i)$.
+
+    **Arguments:**
+
+    - `information`: `"full"` or `"partial"`.
+    - `num_channels`, `P0`, `a`, `b`, `c`, `n0`, `Gamma`, `modulation` ($m_i$),
+      `omegas` ($\\omega_i$): override the defaults above.
+    - `observer_poles`: $\\sigma(S_i - K_i D_i)$ (default $(-30, -31, -32)$: the
+      disturbance estimate settles in about 0.2 time units, before the consensus
+      transient drives the powers far).
+    - `graph`: the partial-information graph (default
+      `Graph.random(N, key=jax.random.PRNGKey(graph_seed), edge_probability=...)`,
+      seed 30 and probability 0.35, $\\lambda_2 = 2.6136$ against the paper's 2.6158).
+    - `x0`: the initial powers (default 0.2 mW per channel, total 2.0 < $P^0$); the
+      initial estimates are $1_N \\otimes x(0)$ and $\\xi(0) = -K_i x_i(0)$ (a zero
+      disturbance estimate).
+    - `t1`: the horizon (default 10 = 1 ms in full, 100 = 10 ms in partial information,
+      whose slowest mode is $e^{-0.128 t}$).
+    - `num_saves`: default 200 per time unit in full and 100 in partial information,
+      enough to resolve the fastest tone (period 0.1).
+    - `solver` (default `Tsit5`: the tones, not stiffness, set the step; in
+      `benchmarks/osnr_solver.py` `Kvaerno5` took as many or more steps, 12-20x the
+      run time, and was less accurate at the same tolerance), `rtol`, `atol`.
+
+    In partial information agents evaluate their costs at their estimates only; the
+    real total power may exceed $P^0$ during gradient play's transient (the cost at
+    the real powers is then undefined), so the action-domain stop of `nejax.simulate`
+    is off there (`divergence_bound=None`); `nejax reproduce` reports the largest
+    total power.
+
+    **Returns:** a `Scenario` with schemes `gradient_play` and `internal_model`.
+    """
+    partial = _information(information)
+    n = int(num_channels)
+    if n < 2:
+        raise ValueError(f"`num_channels` must be at least 2, got {num_channels}.")
+    i1 = np.arange(1, n + 1, dtype=float)
+
+    def vec(name, value, default):
+        v = np.asarray(default if value is None else value, float)
+        v = np.broadcast_to(v, (n,)) if v.ndim == 0 else v
+        if v.shape != (n,):
+            raise ValueError(f"`{name}` must have shape ({n},), got {v.shape}.")
+        return np.array(v)
+
+    a = vec("a", a, 0.5 + 0.05 * i1)
+    b = vec("b", b, 1.0 + 0.1 * i1)
+    c = vec("c", c, np.ones(n))
+    n0 = vec("n0", n0, 0.05 + 0.005 * i1)
+    m = vec("modulation", modulation, 0.1 * i1)
+    omegas = vec("omegas", omegas, 2 * np.pi * i1)
+    if Gamma is None:
+        Gamma = 0.02 + 0.001 * np.abs(i1[:, None] - i1[None, :])
+        np.fill_diagonal(Gamma, 0.0)
+    Gamma = np.asarray(Gamma, float)
+    if Gamma.shape != (n, n):
+        raise ValueError(f"`Gamma` must have shape ({n}, {n}), got {Gamma.shape}.")
+    P0 = float(P0)
+    x0 = np.broadcast_to(np.asarray(0.2 if x0 is None else x0, float), (n,)).copy()
+    if not (np.all(x0 > 0) and x0.sum() < P0):
+        raise ValueError(
+            f"`x0` must lie inside the cost's domain: positive powers with total "
+            f"{x0.sum():.4g} < P0 = {P0}; lower the initial powers."
+        )
+    game = Game(osnr_cost(a, b, c, n0, Gamma, P0), num_agents=n, dim=1)
+    x0 = jnp.asarray(x0[:, None])
+    exos = [bias_and_tones([float(o)]) for o in omegas]
+    im = Agents(order=1, disturbance=exos, observer_poles=[list(observer_poles)] * n)
+    gp = Agents(order=1, disturbance=exos, K=list(im.K), internal_model=False)
+    agents = {"gradient_play": gp, "internal_model": im}
+    im = agents["internal_model"]
+    xi0 = _initial_observer(im, x0)
+    w0 = jnp.asarray(np.stack([[P0, 0.0, P0 * mi] for mi in m]))
+    if partial and graph is None:
+        graph = osnr_graph(n, seed=graph_seed, edge_probability=edge_probability)
+    if not partial and graph is not None:
+        raise ValueError("`graph` is for partial information; pass `information='partial'`.")
+    if t1 is None:
+        t1 = 100.0 if partial else 10.0
+    if num_saves is None:
+        num_saves = int(round((100 if partial else 200) * t1)) + 1
+    x_star = nash_equilibrium(game, x0)
+    params = {
+        "cost": "J_i(x) = a_i x_i + 1/(P0 - sum_j x_j) - b_i ln(1 + c_i x_i / (n0_i + sum_{j!=i} Gamma_ij x_j))",
+        "time_unit": "100 us",
+        "power_unit": "mW",
+        "num_channels": n,
+        "P0": P0,
+        "a": _tolist(a),
+        "b": _tolist(b),
+        "c": _tolist(c),
+        "n0": _tolist(n0),
+        "Gamma": _tolist(Gamma),
+        "modulation": _tolist(m),
+        "omegas": _tolist(omegas),
+        "S": [_tolist(e.S) for e in exos],
+        "D": [_tolist(e.D) for e in exos],
+        "w0": _tolist(w0),
+        "observer_poles": [float(p) for p in observer_poles],
+        "K": _tolist(im.K[:, :, 0]),
+        "information": information,
+        "graph": None if graph is None else _tolist(graph.adjacency),
+        "graph_seed": int(graph_seed) if partial else None,
+        "edge_probability": float(edge_probability) if partial else None,
+        "x0": _tolist(x0[:, 0]),
+        "xi0": _tolist(xi0),
+        "estimates0": "1_N (x) x0" if partial else None,
+        "t1": float(t1),
+        "num_saves": int(num_saves),
+        "solver": type(solver or diffrax.Tsit5()).__name__,
+        "rtol": rtol,
+        "atol": atol,
+    }
+    return Scenario(
+        name=f"osnr_{information}",
+        schemes=("gradient_play", "internal_model"),
+        game=game,
+        agents=agents,
+        graph=graph,
+        x0=x0,
+        xi0=xi0,
+        estimates0=jnp.tile(x0[None], (n, 1, 1)) if partial else None,
+        w0=w0,
+        x_star=x_star,
+        t1=float(t1),
+        num_saves=int(num_saves),
+        solver=diffrax.Tsit5() if solver is None else solver,
+        rtol=float(rtol),
+        atol=float(atol),
+        divergence_bound=None if partial else 1e6,
+        params=params,
+    )
+
+
+def osnr_graph(
+    num_channels: int = 10,
+    *,
+    seed: int = OSNR_GRAPH_SEED,
+    edge_probability: float = OSNR_EDGE_PROBABILITY,
+) -> Graph:
+    """The OSNR scenario's default communication graph,
+    `Graph.random(num_channels, key=jax.random.PRNGKey(seed), edge_probability=...)`
+    ($\\lambda_2 = 2.6136$ for the defaults; the paper's graph had 2.6158).
+
+    Drawn under one `jit` (op by op it compiles dozens of small kernels), then rebuilt
+    from the concrete adjacency for its sparse edge list.
+    """
+    n, p = int(num_channels), float(edge_probability)
+    draw = jax.jit(lambda key: Graph.random(n, key=key, edge_probability=p).adjacency)
+    return Graph(np.asarray(draw(jax.random.PRNGKey(int(seed)))))
+
+
+def get(name: str, **overrides) -> Scenario:
+    """The scenario called `name` (one of `NAMES`), with keyword `overrides` passed to
+    `sensor_network` or `osnr`."""
+    table = {
+        "sensor_velocity_full": lambda **k: sensor_network(1, "full", **k),
+        "sensor_velocity_partial": lambda **k: sensor_network(1, "partial", **k),
+        "sensor_force_full": lambda **k: sensor_network(2, "full", **k),
+        "sensor_force_partial": lambda **k: sensor_network(2, "partial", **k),
+        "osnr_full": lambda **k: osnr("full", **k),
+        "osnr_partial": lambda **k: osnr("partial", **k),
+    }
+    if name not in table:
+        raise ValueError(f"Unknown scenario {name!r}; choose one of {', '.join(NAMES)}.")
+    return table[name](**overrides)

@@ -1,0 +1,90 @@
+"""`nejax reproduce` end to end on two small scenarios, and its failure paths."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nejax import _cli
+import nejax._scenarios
+
+
+SCHEME_KEYS = {"t1", "final_actions", "final_ne_error", "tail_fluctuation", "status"}
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("results")
+    code = _cli.main(
+        ["reproduce", "--out", str(out), "--only", "sensor_velocity_full", "osnr_full"]
+    )
+    return code, out
+
+
+def test_files_and_json_shape(reproduced, capsys):
+    code, out = reproduced
+    assert code == 0
+    for name in ("sensor_velocity_full.png", "osnr_full.png", "summary.json", "REPORT.md"):
+        assert (out / name).stat().st_size > 1000, name
+    assert (out / "sensor_velocity_full.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"nejax_version", "scenarios"}
+    assert isinstance(summary["nejax_version"], str)
+    assert set(summary["scenarios"]) == {"sensor_velocity_full", "osnr_full"}
+    for name, entry in summary["scenarios"].items():
+        assert set(entry) == {"params", "ne", "graph", "runs"}
+        assert entry["graph"] is None  # full information
+        assert isinstance(entry["params"], dict) and "K" in entry["params"]
+        ne = np.asarray(entry["ne"])
+        want = {"sensor_velocity_full": (5, 2), "osnr_full": (10, 1)}[name]
+        assert ne.shape == want
+        schemes = {"sensor_velocity_full": {"disturbance_free", "gradient_play", "internal_model"},
+                   "osnr_full": {"gradient_play", "internal_model"}}[name]
+        assert set(entry["runs"]) == schemes
+        for run in entry["runs"].values():
+            assert set(run) == SCHEME_KEYS
+            assert np.asarray(run["final_actions"]).shape == want
+            assert isinstance(run["final_ne_error"], float)
+            assert isinstance(run["tail_fluctuation"], float)
+            assert run["status"] == "successful"
+            assert run["t1"] == entry["params"]["t1"]
+    report = (out / "REPORT.md").read_text()
+    assert "(sensor_velocity_full.png)" in report and "(osnr_full.png)" in report
+    assert "FAIL" not in report
+
+
+def test_qualitative_results(reproduced):
+    _, out = reproduced
+    runs = json.loads((out / "summary.json").read_text())["scenarios"]
+    sensor = runs["sensor_velocity_full"]["runs"]
+    # gradient play settles at F(x) = d: x* + d / 2, an NE error of sqrt(5) / 4
+    assert sensor["gradient_play"]["final_ne_error"] == pytest.approx(np.sqrt(5) / 4, abs=1e-6)
+    ne = np.asarray(runs["sensor_velocity_full"]["ne"])
+    np.testing.assert_allclose(
+        np.asarray(sensor["gradient_play"]["final_actions"]) - ne, [[0.25, 0.0]] * 5, atol=1e-6
+    )
+    assert sensor["internal_model"]["final_ne_error"] < 1e-3
+    assert sensor["disturbance_free"]["final_ne_error"] < 1e-3
+    osnr = runs["osnr_full"]["runs"]
+    assert osnr["gradient_play"]["tail_fluctuation"] > 1e-2
+    assert osnr["gradient_play"]["final_ne_error"] > 1e-3
+    assert osnr["internal_model"]["tail_fluctuation"] < 1e-6
+    assert osnr["internal_model"]["final_ne_error"] < 1e-6
+
+
+def test_unknown_scenario(tmp_path, capsys):
+    code = _cli.main(["reproduce", "--out", str(tmp_path), "--only", "osnr"])
+    assert code == 2
+    assert "unknown scenario(s) osnr" in capsys.readouterr().err
+
+
+def test_failing_scenario_exits_nonzero(tmp_path, capsys, monkeypatch):
+    def broken(name, **kwargs):
+        raise ValueError("`x0` must lie inside the cost's domain")
+
+    monkeypatch.setattr(nejax._scenarios, "get", broken)
+    code = _cli.main(["reproduce", "--out", str(tmp_path), "--only", "osnr_partial"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "nejax reproduce: FAILED" in err and "osnr_partial: ValueError" in err
+    assert "## Failures" in (tmp_path / "REPORT.md").read_text()
