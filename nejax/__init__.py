@@ -2,8 +2,14 @@
 
 import importlib.metadata
 
-from . import disturbance as disturbance
+from . import disturbance as disturbance, scenarios as scenarios
 from ._agent import Agents as Agents, default_coefficients as default_coefficients
+from ._certify import (
+    AgentCheck as AgentCheck,
+    Certificate as Certificate,
+    certify as certify,
+    loop_jacobian as loop_jacobian,
+)
 from ._closed_loop import ClosedLoop as ClosedLoop, LoopState as LoopState
 from ._game import (
     cost_values as cost_values,
@@ -21,8 +27,33 @@ from ._graph import (
     is_connected as is_connected,
     laplacian as laplacian,
 )
+from ._montecarlo import (
+    Ball as Ball,
+    Box as Box,
+    montecarlo as montecarlo,
+    MonteCarloResult as MonteCarloResult,
+    MonteCarloSummary as MonteCarloSummary,
+    RandomGraphs as RandomGraphs,
+)
+from ._plot import (
+    plot_graph as plot_graph,
+    plot_osnr as plot_osnr,
+    plot_sensor as plot_sensor,
+)
 from ._simulate import simulate as simulate
 from ._solution import Solution as Solution, status_name as status_name
+from ._tune import (
+    agents_from_gains as agents_from_gains,
+    gain_parameters as gain_parameters,
+    observer_poles as observer_poles,
+    GainParameters as GainParameters,
+    integral_squared_error as integral_squared_error,
+    integral_time_absolute_error as integral_time_absolute_error,
+    terminal_error as terminal_error,
+    tune as tune,
+    tuning_loss_and_grad as tuning_loss_and_grad,
+    TuneResult as TuneResult,
+)
 
 
 try:

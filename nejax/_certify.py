@@ -1,0 +1,788 @@
+"""`certify`: the paper's sufficient conditions, and the exact local test it lacks.
+
+Two kinds of evidence about one closed loop:
+
+- the constants of the paper's theory: the strong monotonicity $\\mu$ and Lipschitz
+  constant $\\theta$ of $F$, the Lipschitz constant of the extended pseudo-gradient
+  $\\mathbf{F}$, $\\lambda_2(L)$ and the sufficient condition
+  $\\mu(\\lambda_2 - \\theta) > \\theta^2$; the observer and prediction checks per agent;
+- the spectrum of the Jacobian of the whole closed loop at its equilibrium, which
+  decides local exponential stability exactly (and global stability when the loop is
+  linear, i.e. for quadratic games).
+"""
+
+from collections.abc import Callable
+from typing import Any, NamedTuple, Optional, Union
+
+import equinox as eqx
+import jax
+from jax.flatten_util import ravel_pytree
+import jax.numpy as jnp
+import numpy as np
+
+from ._agent import Agents
+from ._closed_loop import ClosedLoop, LoopState
+from ._custom_types import Array, ArrayLike
+from ._game import Game, nash_equilibrium, pseudo_gradient
+from ._graph import Graph
+
+
+_AFFINE_RTOL = 1e-8
+_MARGINAL_TOL = 1e-9
+
+
+class AgentCheck(eqx.Module):
+    """The observer and prediction checks of one agent.
+
+    - `agent`: its index; `order`: $r_i$.
+    - `has_disturbance`: whether it has an exosystem (the observer fields are `None`
+      otherwise).
+    - `observable`: $(S_i, D_i)$ observable; `marginally_stable`: every eigenvalue of
+      $S_i$ on the imaginary axis is semisimple and none lies to its right.
+    - `observer_poles`: $\\sigma(S_i - K_i D_i)$; `slowest_pole`: its largest real part
+      (the decay rate of the disturbance estimate error $\\rho_i$);
+      `observer_hurwitz`: `slowest_pole < 0`.
+    - `prediction_roots`: roots of $c_{r-1}s^{r-1} + \\dots + c_1 s + 1$ (empty for
+      $r_i = 1$); `prediction_hurwitz`: all in the open left half-plane and
+      $c_{r-1} > 0$.
+    """
+
+    agent: int
+    order: int
+    has_disturbance: bool
+    observable: Optional[bool]
+    marginally_stable: Optional[bool]
+    observer_poles: Optional[np.ndarray]
+    slowest_pole: Optional[float]
+    observer_hurwitz: Optional[bool]
+    prediction_roots: np.ndarray
+    prediction_hurwitz: bool
+
+    @property
+    def ok(self) -> bool:
+        observer = not self.has_disturbance or bool(
+            self.observable and self.marginally_stable and self.observer_hurwitz
+        )
+        return observer and self.prediction_hurwitz
+
+
+class Certificate(eqx.Module):
+    """The report of [`nejax.certify`][]; printed as text, and as Markdown in a notebook.
+
+    Theory constants (over `region` unless `exact`):
+
+    - `exact`: the pseudo-gradient is affine (the game is quadratic): its Jacobian is
+      the same at every sample, so `mu`, `theta`, `theta_extended` are exact and
+      global. Otherwise they are estimates over `region` from sampled Jacobians plus a
+      local refinement: `mu` may be an over-estimate and the thetas under-estimates.
+    - `region`: `(lower, upper)` of the box the estimates cover, profile-shaped.
+    - `num_samples`, `num_dropped`: Jacobians sampled ($x^*$, the box's two extreme
+      corners and the random points), and those dropped for not being finite (points
+      outside the cost's domain).
+    - `mu`: $\\min_x \\lambda_{\\min}(\\tfrac12(J_F + J_F^\\top))$, the strong
+      monotonicity of $F$; `theta`: $\\max_x \\|J_F(x)\\|_2$, its Lipschitz constant.
+    - `theta_extended`: the Lipschitz constant of $\\mathbf{F}$. Its Jacobian is
+      block-diagonal in the agents (row block $i$ of $J_F$ at $\\mathbf{x}^i$), so this
+      is $\\max_i \\max_x \\|(J_F(x))_{i,:}\\|_2$.
+    - `lambda2`: $\\lambda_2(L)$ (`None` in full information).
+    - `condition_theta`: $\\max(\\theta, \\theta_{\\mathbf{F}})$, the $\\theta$ that
+      satisfies both Lipschitz assumptions of the paper.
+    - `condition_margin`: $\\mu(\\lambda_2 - \\theta) - \\theta^2$ in partial
+      information, $\\mu$ in full information (where $\\mu > 0$ is the condition);
+      `condition_holds`: margin $> 0$.
+
+    Observer checks: `agents`, one `AgentCheck` per agent.
+
+    The exact local test (see `certify` for the coordinates):
+
+    - `spectrum`: eigenvalues of the closed loop's Jacobian at its equilibrium, on the
+      states that can move $x$ (actions, derivatives, others' estimates, observer
+      errors $\\rho$); `game_spectrum`: the part without $\\rho$;
+      `observer_spectrum`: $\\bigcup_i \\sigma(S_i - K_i D_i)$.
+    - `set_aside`: how many states were set aside and why (exosystem states, unused
+      own-estimate blocks, observer states without internal model).
+    - `abscissa`: the largest real part of `spectrum`; `rate`: $-$`abscissa`, the
+      local exponential convergence rate ($\\|x(t) - x^*\\| \\sim e^{-\\text{rate}\\,t}$).
+    - `stable`: `abscissa < 0`; `global_verdict`: the verdict holds for every initial
+      condition (the loop is linear: `exact`).
+    - `x_star`: the Nash equilibrium linearised at; `internal_model`,
+      `partial_information`: the configuration.
+    """
+
+    exact: bool
+    region: tuple[np.ndarray, np.ndarray]
+    num_samples: int
+    num_dropped: int
+    mu: float
+    theta: float
+    theta_extended: float
+    lambda2: Optional[float]
+    condition_theta: float
+    condition_margin: float
+    condition_holds: bool
+    agents: tuple[AgentCheck, ...]
+    spectrum: np.ndarray
+    game_spectrum: np.ndarray
+    observer_spectrum: np.ndarray
+    set_aside: dict
+    abscissa: float
+    stable: bool
+    global_verdict: bool
+    x_star: np.ndarray
+    internal_model: bool
+    partial_information: bool
+
+    @property
+    def rate(self) -> float:
+        return -self.abscissa
+
+    @property
+    def verdict(self) -> str:
+        a = self.abscissa
+        if abs(a) <= _MARGINAL_TOL:
+            return f"not exponentially stable: the spectral abscissa is {a:.3g} (marginal)."
+        scope = (
+            "globally (the loop is linear)"
+            if self.global_verdict
+            else "locally, near the equilibrium"
+        )
+        if a < 0:
+            text = (
+                f"converges to x* {scope}, at rate {-a:.4g} "
+                f"(||x - x*|| ~ exp({a:.4g} t))."
+            )
+            if not self.internal_model and any(a.has_disturbance for a in self.agents):
+                text += (
+                    " Without internal model a disturbance w(0) != 0 shifts the "
+                    "equilibrium away from x*."
+                )
+            return text
+        return f"diverges {scope}: an eigenvalue has real part {a:.4g} > 0."
+
+    def _rows(self) -> list[tuple[str, str]]:
+        kind = (
+            "exact (affine pseudo-gradient)"
+            if self.exact
+            else f"estimates over the box region [{_fmt_arr(self.region[0])}, "
+            f"{_fmt_arr(self.region[1])}] ({self.num_samples} samples"
+            + (
+                f", {self.num_dropped} outside the domain dropped"
+                if self.num_dropped
+                else ""
+            )
+            + ", locally refined)"
+        )
+        rows = [
+            ("constants", kind),
+            ("mu (strong monotonicity of F)", f"{self.mu:.6g}"),
+            ("theta (Lipschitz of F)", f"{self.theta:.6g}"),
+            ("theta of extended F", f"{self.theta_extended:.6g}"),
+        ]
+        if self.partial_information:
+            rows += [
+                ("lambda2(L)", f"{self.lambda2:.6g}"),
+                (
+                    "paper: mu (lambda2 - theta) > theta^2",
+                    f"{'holds' if self.condition_holds else 'fails'} (margin "
+                    f"{self.condition_margin:.6g}, theta = {self.condition_theta:.6g})",
+                ),
+            ]
+        else:
+            rows.append(
+                (
+                    "paper: mu > 0 (full information)",
+                    f"{'holds' if self.condition_holds else 'fails'}",
+                )
+            )
+        for c in self.agents:
+            pred = (
+                "none (order 1)"
+                if c.order == 1
+                else f"{'Hurwitz' if c.prediction_hurwitz else 'NOT Hurwitz'} "
+                f"(roots {_fmt_arr(c.prediction_roots)})"
+            )
+            if c.has_disturbance:
+                obs = (
+                    f"(S, D) {'observable' if c.observable else 'NOT observable'}, "
+                    f"S {'marginally stable' if c.marginally_stable else 'NOT marginally stable'}, "
+                    f"sigma(S - K D) = {_fmt_arr(c.observer_poles)}, slowest "
+                    f"{c.slowest_pole:.4g}"
+                )
+            else:
+                obs = "no disturbance"
+            rows.append(
+                (f"agent {c.agent} (order {c.order})", f"{obs}; prediction {pred}")
+            )
+        rows += [
+            (
+                "closed-loop spectrum",
+                f"{len(self.spectrum)} modes, abscissa {self.abscissa:.6g}; slowest "
+                f"game modes {_fmt_arr(_slowest(self.game_spectrum, 4))}",
+            ),
+            (
+                "set aside",
+                ", ".join(f"{v} {k}" for k, v in self.set_aside.items() if v) or "none",
+            ),
+            ("verdict", self.verdict),
+        ]
+        return rows
+
+    def __str__(self) -> str:
+        rows = self._rows()
+        width = max(len(k) for k, _ in rows)
+        return "nejax certificate\n" + "\n".join(
+            f"  {k.ljust(width)}  {v}" for k, v in rows
+        )
+
+    def __repr__(self) -> str:
+        return self.__str__()
+
+    def _repr_markdown_(self) -> str:
+        lines = ["**nejax certificate**", "", "| check | value |", "|---|---|"]
+        lines += [f"| {k} | {v.replace('|', '/')} |" for k, v in self._rows()]
+        return "\n".join(lines)
+
+
+def _fmt_arr(a) -> str:
+    a = np.asarray(a).ravel()
+    if a.size == 0:
+        return "[]"
+    if np.iscomplexobj(a) and np.any(np.abs(a.imag) > 1e-12):
+        return "[" + ", ".join(f"{z.real:.3g}{z.imag:+.3g}j" for z in a) + "]"
+    return "[" + ", ".join(f"{float(np.real(z)):.3g}" for z in a) + "]"
+
+
+def _slowest(eig: np.ndarray, k: int) -> np.ndarray:
+    return eig[np.argsort(-eig.real, kind="stable")][:k]
+
+
+# --- theory constants ------------------------------------------------------------
+
+
+def _flat_jacobian(game: Game, flat: Array) -> Array:
+    def f(z):
+        return game.to_flat(pseudo_gradient(game, game.to_profile(z)))
+
+    return jax.jacfwd(f)(flat)
+
+
+def _row_blocks(game: Game) -> list[np.ndarray]:
+    return [o + np.arange(s) for o, s in zip(game.offsets, game.action_sizes)]
+
+
+def _constants(game: Game, J: Array) -> tuple[Array, Array, Array]:
+    """`(mu, theta, theta_extended)` of one Jacobian."""
+    mu = jnp.linalg.eigvalsh(0.5 * (J + J.T))[0]
+    theta = jnp.linalg.norm(J, 2)
+    theta_ext = jnp.max(
+        jnp.stack([jnp.linalg.norm(J[rows], 2) for rows in _row_blocks(game)])
+    )
+    return mu, theta, theta_ext
+
+
+def _in_domain(game: Game, flat: Array) -> Array:
+    """Whether $F$ is finite at `flat`. A cost that is NaN outside its domain can have
+    a finite (zero) Jacobian there, so the Jacobian alone cannot tell."""
+    return jnp.all(
+        jnp.isfinite(game.to_flat(pseudo_gradient(game, game.to_profile(flat))))
+    )
+
+
+def _sampled_constants(game: Game, points: Array):
+    def one(p):
+        J = jnp.where(_in_domain(game, p), _flat_jacobian(game, p), jnp.nan)
+        return (J,) + _constants(game, J)
+
+    return jax.vmap(one)(points)
+
+
+@eqx.filter_jit
+def _refine(game: Game, starts: Array, lower: Array, upper: Array, steps: int = 25):
+    """Projected normalised-gradient steps from the worst samples: descent on $\\mu$,
+    ascent on both thetas, keeping the best finite value reached."""
+    width = jnp.max(upper - lower)
+    signs = jnp.array([-1.0, 1.0, 1.0])
+
+    def objective(which, p):
+        value = _constants(game, _flat_jacobian(game, p))[which]
+        return jnp.where(_in_domain(game, p), value, jnp.nan)
+
+    def run(which, start):
+        value = lambda p: objective(which, p)  # noqa: E731
+        sign = signs[which]
+
+        def step(carry, h):
+            p, best = carry
+            g = jax.grad(value)(p)
+            g = g / (jnp.linalg.norm(g) + 1e-30)
+            q = jnp.clip(p + sign * h * g, lower, upper)
+            v = value(q)
+            better = jnp.isfinite(v) & (sign * v > sign * best)
+            return (jnp.where(better, q, p), jnp.where(better, v, best)), None
+
+        hs = 0.1 * width * 0.8 ** jnp.arange(steps)
+        (_, best), _ = jax.lax.scan(step, (start, value(start)), hs)
+        return best
+
+    return tuple(run(which, starts[which]) for which in range(3))
+
+
+def _region_box(game: Game, x_star: Array, region) -> tuple[np.ndarray, np.ndarray]:
+    shape = game.profile_shape
+    x = np.asarray(x_star)
+    if region is None:
+        radius = 0.1 * max(1.0, float(np.max(np.abs(x))))
+        return x - radius, x + radius
+    if np.ndim(region) == 0 and not isinstance(region, (tuple, list)):
+        radius = float(region)
+        if not radius > 0:
+            raise ValueError(f"`region` as a radius must be positive, got {region}.")
+        return x - radius, x + radius
+    if not isinstance(region, (tuple, list)) or len(region) != 2:
+        raise ValueError(
+            "`region` must be None, a positive radius around x*, or a pair "
+            "`(lower, upper)` of arrays broadcastable to the game's profile shape "
+            f"{shape}."
+        )
+    try:
+        lower = np.broadcast_to(np.asarray(region[0], float), shape)
+        upper = np.broadcast_to(np.asarray(region[1], float), shape)
+    except ValueError as error:
+        raise ValueError(
+            f"`region` bounds must broadcast to the game's profile shape {shape}: {error}"
+        ) from error
+    if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper))):
+        raise ValueError("`region` bounds must be finite.")
+    if np.any(lower > upper):
+        raise ValueError("`region` needs lower <= upper in every entry.")
+    return lower.copy(), upper.copy()
+
+
+# --- observer checks ---------------------------------------------------------------
+
+
+def _agent_checks(agents: Agents, game: Game) -> tuple[AgentCheck, ...]:
+    checks = []
+    for i, r in enumerate(agents.orders):
+        c = np.asarray(agents.coefficients[i, : r - 1])
+        if r == 1:
+            roots, pred_ok = np.zeros(0, complex), True
+        else:
+            roots = np.roots(np.concatenate([c[::-1], [1.0]]))
+            pred_ok = bool(c[-1] > 0 and np.all(roots.real < 0))
+        exo = agents.exosystem(i)
+        if exo is None:
+            checks.append(
+                AgentCheck(i, r, False, None, None, None, None, None, roots, pred_ok)
+            )
+            continue
+        S, D = np.asarray(exo.S), np.asarray(exo.D)
+        q, n_i = S.shape[0], D.shape[0]
+        K = np.asarray(agents.K[i, :q, :n_i])
+        obs = np.concatenate([D @ np.linalg.matrix_power(S, k) for k in range(q)])
+        observable = bool(
+            np.linalg.matrix_rank(obs, tol=1e-9 * max(1.0, np.abs(obs).max())) == q
+        )
+        poles = np.linalg.eigvals(S - K @ D)
+        slowest = float(np.max(poles.real)) if q else -np.inf
+        checks.append(
+            AgentCheck(
+                i,
+                r,
+                True,
+                observable,
+                _marginally_stable(S),
+                poles,
+                slowest,
+                bool(slowest < 0),
+                roots,
+                pred_ok,
+            )
+        )
+    return tuple(checks)
+
+
+def _marginally_stable(S: np.ndarray) -> bool:
+    """No eigenvalue right of the imaginary axis, and those on it semisimple."""
+    q = S.shape[0]
+    if q == 0:
+        return True
+    eig = np.linalg.eigvals(S)
+    scale = max(1.0, np.abs(eig).max())
+    tol = 1e-8 * scale
+    if np.any(eig.real > tol):
+        return False
+    for lam in eig[np.abs(eig.real) <= tol]:
+        algebraic = int(np.sum(np.abs(eig - lam) <= 1e-6 * scale))
+        geometric = q - np.linalg.matrix_rank(S - lam * np.eye(q), tol=1e-6 * scale)
+        if geometric < algebraic:
+            return False
+    return True
+
+
+# --- the closed loop in coordinates (x, v, other estimates, rho | w) ---------------
+
+
+class _Coordinates(NamedTuple):
+    """Index sets (`np.nonzero` tuples) of the live coordinates of a `LoopState`."""
+
+    actions: tuple[np.ndarray, ...]
+    derivatives: tuple[np.ndarray, ...]
+    estimates: Optional[tuple[np.ndarray, ...]]
+    observer: Optional[tuple[np.ndarray, ...]]
+    exosystem: tuple[np.ndarray, ...]
+
+    def sizes(self) -> dict:
+        def n(idx):
+            return 0 if idx is None else len(idx[0])
+
+        return dict(
+            actions=n(self.actions),
+            derivatives=n(self.derivatives),
+            estimates=n(self.estimates),
+            observer=n(self.observer),
+            exosystem=n(self.exosystem),
+        )
+
+
+def _coordinates(loop: ClosedLoop) -> _Coordinates:
+    game, agents = loop.game, loop.agents
+    m = game.max_action_size
+    r, q = agents.max_order, agents.exosystem_size
+    sizes = np.asarray(game.action_sizes)
+    orders = np.asarray(agents.orders)
+    qs = np.asarray(agents.exosystem_sizes)
+    act = np.arange(m)[None, :] < sizes[:, None]
+    der = (np.arange(r - 1)[None, :, None] < (orders[:, None, None] - 1)) & act[
+        :, None, :
+    ]
+    exo = np.arange(q)[None, :] < qs[:, None]
+    est = None
+    if loop.partial_information:
+        est = np.nonzero(~loop.own_block_mask())
+    obs = np.nonzero(exo) if agents.internal_model else None
+    return _Coordinates(np.nonzero(act), np.nonzero(der), est, obs, np.nonzero(exo))
+
+
+def _change_of_coordinates(loop: ClosedLoop, template: LoopState):
+    """`(P, T)`: the linear maps between the raw flattened `LoopState` $y$ and the live
+    coordinates $z = (x, v, \\boldsymbol{x}_{-i}, \\rho, w)$: $z = P y$ and, on states
+    whose other entries are zero, $y = T z$ ($P T = I$). With $\\rho = w - K v^{r-1} -
+    \\xi$, $T$ sets $\\xi = w - K v^{r-1} - \\rho$. The Jacobian in $z$ is
+    $P A_{\\mathrm{raw}} T$."""
+    co = _coordinates(loop)
+    flat, unravel = ravel_pytree(template)
+    index = jax.tree_util.tree_map(
+        lambda a: np.asarray(a).round().astype(int),
+        unravel(jnp.arange(flat.shape[0], dtype=flat.dtype)),
+    )
+    size, sizes = flat.shape[0], co.sizes()
+    rows = [index.actions[co.actions], index.derivatives[co.derivatives]]
+    if co.estimates is not None:
+        rows.append(index.estimates[co.estimates])
+    num_plain = sum(len(r) for r in rows)
+    live_w = index.exosystem[co.exosystem]
+    num_z = num_plain + sizes["observer"] + len(live_w)
+    P = np.zeros((num_z, size))
+    T = np.zeros((size, num_z))
+    plain = np.concatenate(rows) if rows else np.zeros(0, int)
+    P[np.arange(num_plain), plain] = 1.0
+    T[plain, np.arange(num_plain)] = 1.0
+    w_cols = num_plain + sizes["observer"] + np.arange(len(live_w))
+    P[w_cols, live_w] = 1.0
+    T[live_w, w_cols] = 1.0
+    if co.observer is not None:
+        K = np.asarray(loop.agents.K)
+        column = {int(j): c for c, j in enumerate(plain)}
+        w_col = {int(j): c for c, j in zip(w_cols, live_w)}
+        for k, (i, a) in enumerate(zip(*co.observer)):
+            row = num_plain + k
+            xi, w = index.observer[i, a], index.exosystem[i, a]
+            r = loop.agents.orders[i]
+            top = index.actions[i] if r == 1 else index.derivatives[i, r - 2]
+            P[row, w] += 1.0
+            P[row, xi] -= 1.0
+            T[xi, row] = -1.0
+            T[xi, w_col[int(w)]] += 1.0
+            for b, j in enumerate(top):
+                if K[i, a, b] != 0.0:
+                    P[row, j] -= K[i, a, b]
+                    T[xi, column[int(j)]] -= K[i, a, b]
+    return P, T
+
+
+@eqx.filter_jit
+def _raw_jacobian(loop: ClosedLoop, state: LoopState):
+    """$\\partial f / \\partial y$ and $f$ on the flattened `LoopState`, at `state`."""
+    flat, unravel = ravel_pytree(state)
+
+    def f(y):
+        return ravel_pytree(loop.vector_field(0.0, unravel(y)))[0]
+
+    return jax.jacfwd(f)(flat), f(flat)
+
+
+@eqx.filter_jit
+def _sample_jacobians(game: Game, x_star, lower, upper, key, num_samples: int):
+    u = jax.random.uniform(key, (num_samples, game.num_actions), x_star.dtype)
+    points = jnp.concatenate(
+        [
+            game.to_flat(x_star)[None],
+            lower[None],
+            upper[None],
+            lower[None] + u * (upper - lower)[None],
+        ]
+    )
+    return points, _sampled_constants(game, points)
+
+
+def _all_pairs(loop: ClosedLoop) -> ClosedLoop:
+    """The same loop with every ordered pair in the graph's edge list (zero weights
+    where there is no edge): the Laplacian is unchanged, and graphs on the same nodes
+    then share one compilation."""
+    if loop.graph is None:
+        return loop
+    n = loop.graph.num_nodes
+    s, r = np.nonzero(~np.eye(n, dtype=bool))
+    graph = Graph(loop.graph.adjacency, senders=s, receivers=r)
+    return eqx.tree_at(lambda lp: lp.graph, loop, graph)
+
+
+# --- the report ---------------------------------------------------------------------
+
+
+def certify(
+    game: Game,
+    agents: Agents,
+    graph: Optional[Graph] = None,
+    *,
+    region: Union[None, float, tuple[ArrayLike, ArrayLike]] = None,
+    x_star: Optional[ArrayLike] = None,
+    num_samples: int = 64,
+    key: Optional[Array] = None,
+) -> Certificate:
+    """Certify a closed loop: the paper's conditions, and the exact local test.
+
+    **Theory constants.** $\\mu$, $\\theta$ and $\\theta_{\\mathbf F}$ come from
+    Jacobians $J_F(x)$ (by `jax.jacfwd`) at $x^*$, the box's lower and upper corners
+    and `num_samples` uniform points of the box `region`; on a convex region, $\\mu = \\min \\lambda_{\\min}$ of the
+    symmetric part and $\\theta = \\max \\|J_F\\|_2$. If every Jacobian agrees with the
+    one at $x^*$ (relative `1e-8`) the pseudo-gradient is affine and the constants are
+    exact and global. Otherwise the extreme samples are refined by 25 projected
+    normalised-gradient steps, and the report labels the values as estimates over the
+    region. Jacobians that are not finite (outside the cost's domain) are dropped.
+
+    **The exact local test.** The closed loop $\\dot y = f(y)$ is linearised at its
+    equilibrium ($x = x^*$, zero derivatives, estimates $1_N \\otimes x^*$, $w = 0$,
+    $\\rho = 0$; see `ClosedLoop.equilibrium`) in the coordinates $(x, v, \\boldsymbol{x}_{-i}, \\rho \\mid w)$ with
+    $\\rho_i = w_i - (K_i v_i^{r-1} + \\xi_i)$ replacing $\\xi_i$. In them
+    $u_i + d_i = -(\\text{feedback}) + D_i\\rho_i$, so
+
+    - the exosystem $\\dot w = S w$ is autonomous and nothing else depends on it: its
+      marginally stable modes are an invariant, decoupled block and are set aside (this
+      is checked numerically on the Jacobian);
+    - $\\dot\\rho = (S - K D)\\rho$ is a triangular block: its modes are
+      $\\sigma(S_i - K_i D_i)$, and they do move $x$ (through $D\\rho$), so they stay;
+    - an agent's own-estimate block is never read (its real prediction replaces it)
+      and its derivative is identically zero: dropped. So are the observer states
+      without internal model (constant, never read), and the zero padding of
+      `LoopState` (entries beyond an agent's action size, order or exosystem size:
+      nothing reads them; padded derivatives of order-$r$ agents relax on their own at
+      $-1/c_{r-1}$).
+
+    Without internal model, $w$ drives $x$ through $D w$; the modes of $x$ are still
+    those of the remaining block, but a disturbance shifts the equilibrium.
+
+    The remaining spectrum decides local exponential stability, and its abscissa is
+    the rate. For quadratic games the loop is linear, so the verdict is global.
+
+    **Arguments:**
+
+    - `game`, `agents`, `graph`: the closed loop, as for [`nejax.simulate`][]
+      (`graph=None`: full information).
+    - `region`: where the non-quadratic estimates hold: `None` (a box of half-width
+      $0.1 \\max(1, \\|x^*\\|_\\infty)$ around $x^*$, halved, up to 7 times, until
+      every sampled Jacobian is finite, i.e. until it fits in the cost's domain), a
+      positive half-width around $x^*$, or `(lower, upper)` broadcastable to the
+      profile shape.
+    - `x_star`: the Nash equilibrium (default `game.nash_equilibrium()`).
+    - `num_samples`: sampled Jacobians.
+    - `key`: PRNG key of the samples (default `jax.random.key(0)`).
+
+    **Returns:** a `Certificate`.
+    """
+    loop = ClosedLoop(game, agents, graph)
+    if int(num_samples) < 1:
+        raise ValueError(f"`num_samples` must be at least 1, got {num_samples}.")
+    dtype = jnp.result_type(float)
+    if x_star is None:
+        x_star = nash_equilibrium(game)
+    x_star = jnp.asarray(x_star, dtype)
+    if x_star.shape != game.profile_shape:
+        raise ValueError(
+            f"`x_star` must have the game's profile shape {game.profile_shape}, got "
+            f"{x_star.shape}."
+        )
+    if not bool(jnp.all(jnp.isfinite(x_star))):
+        raise ValueError("`x_star` holds NaN or inf.")
+    lower, upper = _region_box(game, x_star, region)
+    key = jax.random.key(0) if key is None else key
+
+    flat_x = np.asarray(game.to_flat(x_star))
+    for _ in range(8 if region is None else 1):
+        flat_lo = np.asarray(lower, float).reshape(-1)
+        flat_hi = np.asarray(upper, float).reshape(-1)
+        points, constants = _sample_jacobians(
+            game, x_star, flat_lo, flat_hi, key, int(num_samples)
+        )
+        points = np.asarray(points)
+        J, mus, thetas, theta_exts = (np.asarray(a) for a in constants)
+        inside = np.all(np.isfinite(J.reshape(J.shape[0], -1)))
+        if inside or not np.isfinite(J[0]).all():
+            break
+        # The default box reaches out of the cost's domain: halve it around x*.
+        lower = game.to_profile(jnp.asarray((flat_x + flat_lo) / 2))
+        upper = game.to_profile(jnp.asarray((flat_x + flat_hi) / 2))
+        lower, upper = np.asarray(lower), np.asarray(upper)
+    equilibrium = loop.equilibrium(x_star)
+    A_raw, f_raw = (np.asarray(a) for a in _raw_jacobian(_all_pairs(loop), equilibrium))
+    P, T = _change_of_coordinates(loop, equilibrium)
+    A, residual = P @ A_raw @ T, P @ f_raw
+    finite = np.all(np.isfinite(J.reshape(J.shape[0], -1)), axis=1)
+    if not finite[0]:
+        raise ValueError(
+            "The pseudo-gradient's Jacobian is not finite at `x_star`; pass the Nash "
+            "equilibrium of the game (inside the cost's domain)."
+        )
+    J0 = J[0]
+    spread = np.max(np.abs(J[finite] - J0[None]))
+    exact = bool(spread <= _AFFINE_RTOL * max(1.0, np.abs(J0).max()))
+    mu = float(np.min(mus[finite]))
+    theta = float(np.max(thetas[finite]))
+    theta_ext = float(np.max(theta_exts[finite]))
+    if not exact:
+        masked = [
+            np.where(finite, v, s * np.inf)
+            for v, s in ((mus, 1), (thetas, -1), (theta_exts, -1))
+        ]
+        starts = jnp.stack(
+            [
+                points[int(np.argmin(masked[0]))],
+                points[int(np.argmax(masked[1]))],
+                points[int(np.argmax(masked[2]))],
+            ]
+        )
+        r_mu, r_th, r_te = (
+            float(v)
+            for v in _refine(game, starts, jnp.asarray(flat_lo), jnp.asarray(flat_hi))
+        )
+        mu = min(mu, r_mu) if np.isfinite(r_mu) else mu
+        theta = max(theta, r_th) if np.isfinite(r_th) else theta
+        theta_ext = max(theta_ext, r_te) if np.isfinite(r_te) else theta_ext
+
+    cond_theta = max(theta, theta_ext)
+    lam2 = None
+    if loop.partial_information:
+        a = np.asarray(loop.graph.adjacency)
+        lam2 = float(np.linalg.eigvalsh(np.diag(a.sum(axis=1)) - a)[1])
+        margin = mu * (lam2 - cond_theta) - cond_theta**2
+        holds = bool(mu > 0 and lam2 > cond_theta and margin > 0)
+    else:
+        margin = mu
+        holds = bool(mu > 0)
+
+    checks = _agent_checks(loop.agents, game)
+
+    co = _coordinates(loop)
+    sizes = co.sizes()
+    n_w = sizes["exosystem"]
+    n_core = A.shape[0] - n_w
+    n_rho = sizes["observer"]
+    core = A[:n_core, :n_core]
+    scale = max(1.0, np.abs(core).max())
+    if not np.all(np.isfinite(A)):
+        raise ValueError(
+            "The closed loop's Jacobian at the equilibrium is not finite; check that "
+            "`x_star` lies inside the cost's domain."
+        )
+    if (
+        loop.agents.internal_model
+        and n_w
+        and np.abs(A[:n_core, n_core:]).max() > 1e-8 * scale
+    ):
+        raise RuntimeError(
+            "internal error: the exosystem states are not decoupled in the "
+            "(x, v, estimates, rho) coordinates."
+        )
+    if n_rho and np.abs(core[n_core - n_rho :, : n_core - n_rho]).max() > 1e-8 * scale:
+        raise RuntimeError("internal error: rho does not obey rho' = (S - K D) rho.")
+    if (
+        np.abs(residual[:n_core]).max()
+        > 1e-6 * max(1.0, float(np.abs(x_star).max())) * scale
+    ):
+        raise ValueError(
+            "`x_star` is not an equilibrium of the closed loop (the vector field there "
+            f"has size {np.abs(residual).max():.3g}); pass the game's Nash equilibrium."
+        )
+    spectrum = np.linalg.eigvals(core) if n_core else np.zeros(0, complex)
+    game_part = core[: n_core - n_rho, : n_core - n_rho]
+    game_spectrum = (
+        np.linalg.eigvals(game_part) if game_part.size else np.zeros(0, complex)
+    )
+    obs_spectrum = (
+        np.linalg.eigvals(core[n_core - n_rho :, n_core - n_rho :])
+        if n_rho
+        else np.zeros(0, complex)
+    )
+    abscissa = float(np.max(spectrum.real)) if spectrum.size else -np.inf
+
+    la = loop.agents
+    n_own = game.num_actions if loop.partial_information else 0
+    set_aside = {
+        "exosystem states w (autonomous, decoupled)": n_w,
+        "unused own-estimate entries": n_own,
+        "observer states without internal model": 0 if la.internal_model else n_w,
+    }
+    return Certificate(
+        exact=exact,
+        region=(np.asarray(lower), np.asarray(upper)),
+        num_samples=int(points.shape[0]),
+        num_dropped=int(np.sum(~finite)),
+        mu=mu,
+        theta=theta,
+        theta_extended=theta_ext,
+        lambda2=lam2,
+        condition_theta=cond_theta,
+        condition_margin=float(margin),
+        condition_holds=holds,
+        agents=checks,
+        spectrum=spectrum,
+        game_spectrum=game_spectrum,
+        observer_spectrum=obs_spectrum,
+        set_aside=set_aside,
+        abscissa=abscissa,
+        stable=bool(abscissa < -_MARGINAL_TOL),
+        global_verdict=exact,
+        x_star=np.asarray(x_star),
+        internal_model=la.internal_model,
+        partial_information=loop.partial_information,
+    )
+
+
+def loop_jacobian(
+    game: Game, agents: Agents, graph: Optional[Graph] = None, *, x_star: Any = None
+) -> tuple[Array, LoopState, Callable[[Array], LoopState]]:
+    """The Jacobian of `ClosedLoop.vector_field` on the flattened `LoopState`
+    (`jax.flatten_util.ravel_pytree` order), at the equilibrium of `certify`.
+
+    **Returns:** `(A, equilibrium, unravel)`. For a quadratic game the loop is affine,
+    so $y(t) = y^* + e^{A t}(y(0) - y^*)$ exactly, with
+    $y^* = $ `ravel_pytree(equilibrium)[0]`; `unravel` maps a flat state back to a
+    `LoopState`. Shares its compilation with `certify`.
+    """
+    loop = ClosedLoop(game, agents, graph)
+    if x_star is None:
+        x_star = nash_equilibrium(game)
+    equilibrium = loop.equilibrium(jnp.asarray(x_star, jnp.result_type(float)))
+    A, _ = _raw_jacobian(_all_pairs(loop), equilibrium)
+    return A, equilibrium, ravel_pytree(equilibrium)[1]

@@ -1,0 +1,111 @@
+"""The exact fast path for linear closed loops (quadratic games, linear agents).
+
+For a quadratic game every closed loop of NOTES.md is affine in its state,
+$\\dot y = A y + c$, so with the augmented state $z = (y, 1)$ and
+$\\bar A = [[A, c], [0, 0]]$ the trajectory is exactly $z(t) = e^{\\bar A t} z(0)$.
+`A` comes from `jax.jacfwd` of `ClosedLoop.vector_field` on the flattened state.
+"""
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+from jax.flatten_util import ravel_pytree
+import jax.numpy as jnp
+
+from ._closed_loop import ClosedLoop, LoopState
+from ._custom_types import Array, Float
+
+
+def flat_vector_field(
+    loop: ClosedLoop, template: LoopState
+) -> tuple[Callable[[Array], Array], Array, Callable[[Array], LoopState]]:
+    """The vector field on the flattened state: `(f, y_flat, unravel)`."""
+    y_flat, unravel = ravel_pytree(template)
+
+    def f(z):
+        return ravel_pytree(loop.vector_field(0.0, unravel(z)))[0]
+
+    return f, y_flat, unravel
+
+
+def affine_parts(f: Callable[[Array], Array], y: Array) -> tuple[Array, Array]:
+    """`(A, c)` with $f(z) = A z + c$ for an affine `f`, from `f` at `y` and at
+    `y + e_j` (one batched evaluation: exact for affine maps up to rounding, and far
+    cheaper to compile than `jax.jacfwd`)."""
+    d = y.shape[0]
+    points = jnp.concatenate([y[None, :], y[None, :] + jnp.eye(d, dtype=y.dtype)])
+    values = jax.vmap(f)(points)
+    A = (values[1:] - values[:1]).T
+    return A, values[0] - A @ y
+
+
+def augmented_matrix(loop: ClosedLoop, template: LoopState) -> Float[Array, "d+1 d+1"]:
+    """$\bar A = [[A, c], [0, 0]]$ with $f(y) = A y + c$ (for an affine closed loop)."""
+    f, y, _ = flat_vector_field(loop, template)
+    A, c = affine_parts(f, y)
+    d = y.shape[0]
+    top = jnp.concatenate([A, c[:, None]], axis=1)
+    return jnp.concatenate([top, jnp.zeros((1, d + 1), A.dtype)], axis=0)
+
+
+@eqx.filter_jit
+def _second_difference(loop: ClosedLoop, template: LoopState, key: Array):
+    f, y, _ = flat_vector_field(loop, template)
+    scale = 1.0 + jnp.max(jnp.abs(y))
+    k1, k2, k3 = jax.random.split(key, 3)
+    y1 = y + scale * jax.random.normal(k1, y.shape, y.dtype)
+    y2 = y + scale * jax.random.normal(k2, y.shape, y.dtype)
+    v = scale * jax.random.normal(k3, y.shape, y.dtype)
+    values = jax.vmap(f)(jnp.stack([y1 + v, y1, y2 + v, y2]))
+    return values[0] - values[1] - values[2] + values[3], jnp.max(jnp.abs(values))
+
+
+def is_affine(
+    loop: ClosedLoop, template: LoopState, *, key: Array, rtol: float = 1e-9
+) -> bool:
+    """Whether the closed loop is affine in its state, $f(y) = A y + c$.
+
+    Checked by the second difference $f(y_1 + v) - f(y_1) - f(y_2 + v) + f(y_2)$ at
+    random $y_1, y_2, v$ (at the state's own scale), which is zero (to rounding,
+    `rtol` times the largest $|f|$) for an affine $f$ and non-zero with probability
+    one otherwise. A quadratic game with nejax's (always linear) agents passes.
+    Non-finite values (a cost evaluated outside its domain) count as not affine.
+    """
+    diff, size = jax.device_get(_second_difference(loop, template, key))
+    if not (bool(jnp.all(jnp.isfinite(diff))) and bool(jnp.isfinite(size))):
+        return False
+    return bool(jnp.max(jnp.abs(diff)) <= rtol * max(1.0, float(size)))
+
+
+def propagate(
+    A_aug: Float[Array, "d d"], dt: Array, num_times: int, M0: Float[Array, "d k"]
+) -> Float[Array, "times d k"]:
+    """$M_k = e^{\\bar A k\\,dt} M_0$ for $k = 0..T-1$: one `expm`, then `T - 1` matrix
+    products (uniform save times)."""
+    E = expm(A_aug * dt)
+
+    def step(M, _):
+        return E @ M, M
+
+    _, Ms = jax.lax.scan(step, M0, None, length=num_times)
+    return Ms
+
+
+def expm(A: Float[Array, "d d"], *, degree: int = 18) -> Float[Array, "d d"]:
+    """$e^A$ by scaling and squaring with a degree-18 Taylor polynomial.
+
+    $A$ is scaled by $2^{-s}$ to 1-norm at most 1, where the Taylor remainder is below
+    $1/19! < 10^{-17}$, then squared back $s$ times. Only matrix products, so it
+    compiles in a fraction of the time of `jax.scipy.linalg.expm` (whose Pade
+    branches dominated the fast path's compile time) and batches under `vmap`.
+    """
+    norm = jnp.max(jnp.sum(jnp.abs(A), axis=-2))
+    s = jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300)))
+    s = jnp.clip(jnp.where(jnp.isfinite(s), s, 0.0), 0.0, 1023.0).astype(jnp.int32)
+    X = A * jnp.exp2(-s.astype(A.dtype))
+    eye = jnp.eye(A.shape[-1], dtype=A.dtype)
+    E = eye
+    for k in range(degree, 0, -1):
+        E = eye + (X @ E) / k
+    return jax.lax.fori_loop(0, s, lambda _, M: M @ M, E)

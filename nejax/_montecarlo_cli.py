@@ -1,0 +1,82 @@
+"""`nejax montecarlo SCENARIO -n N --out DIR`: a Monte-Carlo batch over $w(0)$ around a
+scenario's nominal disturbance, written as `results.npz`, `summary.json` and plots."""
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def disturbance_box(w0, spread: float):
+    """The box $w_0 \\pm (\\mathrm{spread}\\,|w_0| + 0.1\\,\\mathrm{spread} \\max|w_0|)$
+    around a nominal exosystem state (zero entries vary too)."""
+    from ._montecarlo import Box
+
+    w0 = jnp.asarray(w0)
+    half = spread * jnp.abs(w0) + 0.1 * spread * jnp.max(jnp.abs(w0))
+    return Box(w0 - half, w0 + half)
+
+
+def run_montecarlo(args: argparse.Namespace) -> int:
+    """Run `nejax montecarlo`; returns 0 when every trajectory converged, 1 otherwise
+    (the results are written either way), 2 on bad arguments."""
+    from . import _scenarios
+    from ._montecarlo import montecarlo
+
+    try:
+        scenario = _scenarios.get(args.scenario)
+    except ValueError as error:
+        print(f"nejax montecarlo: {error}")
+        return 2
+    spread = float(getattr(args, "spread", 0.2))
+    if not spread >= 0:
+        print(f"nejax montecarlo: `--spread` must be >= 0, got {spread}.")
+        return 2
+    t1 = getattr(args, "t1", None) or scenario.t1
+    num_saves = getattr(args, "num_saves", None) or min(scenario.num_saves, 401)
+    W = disturbance_box(scenario.w0, spread)
+    result = montecarlo(
+        scenario.game,
+        scenario.agents["internal_model"],
+        W,
+        int(args.n),
+        t1=t1,
+        key=jax.random.PRNGKey(int(args.seed)),
+        graphs=scenario.graph,
+        chunk_size=getattr(args, "chunk_size", None),
+        checkpoint=getattr(args, "checkpoint", None),
+        tol=float(getattr(args, "tol", 1e-3)),
+        num_saves=int(num_saves),
+        method=getattr(args, "method", "auto"),
+        solver=scenario.solver,
+        rtol=scenario.rtol,
+        atol=scenario.atol,
+        divergence_bound=scenario.divergence_bound,
+        x0=scenario.x0,
+        xi0=scenario.xi0,
+        estimates0=scenario.estimates0,
+        x_star=scenario.x_star,
+        progress=not getattr(args, "quiet", False),
+    )
+    out = Path(args.out)
+    summary = result.save(out)
+    result.save_plots(out)
+    meta = {
+        "scenario": args.scenario,
+        "n": int(args.n),
+        "seed": int(args.seed),
+        "spread": spread,
+        "t1": float(t1),
+        "W": {"low": np.asarray(W.low).tolist(), "high": np.asarray(W.high).tolist()},
+    }
+    (out / "run.json").write_text(json.dumps(meta, indent=2))
+    print(
+        f"{args.scenario}: {summary['num_trajectories']} trajectories ({result.method}), "
+        f"{100 * summary['fraction_converged']:.1f}% converged below {summary['tol']:g}, "
+        f"{summary['num_failed']} failed; worst final NE error "
+        f"{summary['worst']['final_ne_error']:.3e}; results in {out}/"
+    )
+    return 0 if summary["fraction_converged"] == 1.0 else 1

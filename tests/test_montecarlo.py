@@ -1,0 +1,357 @@
+import json
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+
+import diffrax
+import equinox as eqx
+from helpers import sensor_cost
+import jax
+import jax.numpy as jnp
+from montecarlo_helpers import tiny_run
+import numpy as np
+import pytest
+
+import nejax as nx
+from nejax import _montecarlo
+
+
+T1 = 10.0
+NUM_SAVES = 21
+
+
+@pytest.fixture(scope="module")
+def sensor():
+    game = nx.Game(sensor_cost(), num_agents=5, dim=2)
+    agents = nx.Agents(order=1, disturbance=nx.disturbance.constant(2))
+    # The game is quadratic: x* solves the linear system F(x) = J x + F(0) = 0.
+    @jax.jit
+    def solve(x):
+        F = jax.jacfwd(lambda x: nx.pseudo_gradient(game, x).reshape(-1))
+        J = F(x).reshape(10, 10)
+        return jnp.linalg.solve(J, -nx.pseudo_gradient(game, x).reshape(-1)).reshape(5, 2)
+
+    return game, agents, solve(jnp.zeros((5, 2)))
+
+
+def _box():
+    return nx.Box(jnp.array([0.0, -0.5]), jnp.array([1.0, 0.5]))
+
+
+def _run(sensor, **kwargs):
+    game, agents, x_star = sensor
+    options = dict(
+        t1=T1,
+        key=jax.random.PRNGKey(0),
+        graphs=nx.Graph.ring(5),
+        num_saves=NUM_SAVES,
+        x_star=x_star,
+        progress=False,
+    )
+    options.update(kwargs)
+    W = options.pop("W", _box())
+    n = options.pop("n", 5)
+    return nx.montecarlo(game, agents, W, n, **options)
+
+
+@pytest.fixture(scope="module")
+def linear_result(sensor):
+    return _run(sensor, method="linear", keep_ne_error=True)
+
+
+def test_auto_picks_linear_for_a_quadratic_game(sensor):
+    res = _run(sensor)
+    assert res.method == "linear"
+
+
+def test_linear_path_matches_diffrax(sensor, linear_result):
+    ref = _run(sensor, method="vmap", rtol=1e-11, atol=1e-12, keep_ne_error=True)
+    lin = linear_result
+    assert ref.method == "vmap"
+    for other in (ref,):
+        np.testing.assert_allclose(lin.final_actions, other.final_actions, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(lin.ne_error, other.ne_error, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(
+            lin.final_consensus_error, other.final_consensus_error, rtol=0, atol=1e-8
+        )
+        assert np.all(other.succeeded)
+    np.testing.assert_array_equal(lin.w0, ref.w0)
+    assert np.all(lin.status == "successful")
+    # Per-trajectory metrics are the ones defined from the NE error curve.
+    ne = lin.ne_error
+    np.testing.assert_array_equal(lin.final_ne_error, ne[:, -1])
+    np.testing.assert_array_equal(lin.peak_ne_error, ne.max(axis=1))
+    np.testing.assert_allclose(lin.envelope[0], ne.min(axis=0))
+    np.testing.assert_allclose(lin.envelope[2], ne.max(axis=0))
+    np.testing.assert_allclose(lin.envelope[1], np.exp(np.log(ne).mean(axis=0)), rtol=1e-12)
+    # The loop converges towards x*: the error at t1 is well below its peak.
+    assert np.all(lin.final_ne_error < 0.5 * lin.peak_ne_error)
+
+
+def test_settling_time_definition(sensor, linear_result):
+    res = linear_result
+    tol = 0.5
+    again = _run(sensor, method="linear", tol=tol)
+    for i in range(res.num_trajectories):
+        below = res.ne_error[i] < tol
+        stays = np.array([below[k:].all() for k in range(below.size)])
+        want = res.ts[np.argmax(stays)] if stays.any() else np.inf
+        assert again.settling_time[i] == want
+    assert np.all(np.isfinite(again.settling_time))
+    assert np.all(np.isinf(res.settling_time))  # tol 1e-3 is not reached by t1 = 10
+    assert np.all(~res.converged) and np.all(again.converged)
+
+
+def test_chunks_compile_once_and_do_not_change_results(sensor, linear_result, monkeypatch):
+    counted = eqx.debug.assert_max_traces(_montecarlo._compute_chunk, max_traces=1)
+    monkeypatch.setattr(_montecarlo, "_compute_chunk", counted)
+    chunked = _run(sensor, method="linear", chunk_size=2, keep_ne_error=True)
+    # A second run with other disturbances reuses the same compilation.
+    other = _run(sensor, method="linear", chunk_size=2, key=jax.random.PRNGKey(7))
+    assert not np.allclose(other.w0, chunked.w0)
+    np.testing.assert_allclose(chunked.ne_error, linear_result.ne_error, rtol=1e-13, atol=1e-14)
+    np.testing.assert_array_equal(chunked.w0, linear_result.w0)
+
+
+def test_explicit_w_and_samples_of_box_and_ball(sensor):
+    game, agents, _ = sensor
+    box = _box()
+    sample = eqx.filter_jit(lambda W, key: W.sample(key, 200, (5, 2)))
+    w = np.asarray(sample(box, jax.random.PRNGKey(3)))
+    assert w.shape == (200, 5, 2)
+    assert np.all(w[..., 0] >= 0.0) and np.all(w[..., 0] <= 1.0)
+    assert np.all(w[..., 1] >= -0.5) and np.all(w[..., 1] <= 0.5)
+    ball = nx.Ball(jnp.ones((5, 2)), 0.5)
+    b = np.asarray(sample(ball, jax.random.PRNGKey(3)))
+    radii = np.linalg.norm((b - 1.0).reshape(200, -1), axis=1)
+    assert np.all(radii <= 0.5 + 1e-12) and radii.max() > 0.4
+    explicit = w[:3]
+    explicit = w[:5]
+    res = _run(sensor, W=explicit, n=None, method="linear")
+    np.testing.assert_array_equal(res.w0, explicit)
+    assert res.num_trajectories == 5
+
+
+def test_random_and_stacked_graphs(sensor):
+    lin = _run(sensor, graphs=nx.RandomGraphs(0.4), method="linear")
+    graphs = [lin.graph(i) for i in range(5)]
+    adjacencies = [np.asarray(g.adjacency) for g in graphs]
+    assert any(not np.array_equal(adjacencies[0], a) for a in adjacencies[1:])
+    for i, g in enumerate(graphs):
+        assert g.is_connected
+        np.testing.assert_allclose(lin.lambda2[i], float(g.lambda2), rtol=1e-10)
+    # The same graphs given as a stacked batch (trajectory i on graph i % 5).
+    stacked = _run(sensor, graphs=nx.Graph.stack(graphs[:4] + [nx.Graph.complete(5)]),
+                   W=lin.w0, n=None, method="linear")
+    np.testing.assert_allclose(stacked.final_actions[:4], lin.final_actions[:4], atol=1e-12)
+    np.testing.assert_allclose(stacked.lambda2[4], 5.0)
+    assert not np.allclose(stacked.final_actions[4], lin.final_actions[4])
+
+
+_W3 = np.array([[[0.1], [0.0]], [[8.0], [8.0]], [[-0.2], [0.1]]])
+
+
+def test_a_failing_trajectory_is_reported_not_dropped():
+    # Trajectory 1's disturbance drives x_1 past 2, out of the cost's domain.
+    results = {}
+    for method in ("linear", "vmap", "batched"):
+        res = tiny_run(W=_W3, n=None, method=method, t1=20.0, max_steps=4096)
+        results[method] = res
+        assert res.method == method
+        assert list(res.status) == ["successful", "left_domain", "successful"], method
+        assert list(res.succeeded) == [True, False, True]
+        assert np.all(res.final_ne_error[[0, 2]] < 1e-3)  # the others are untouched
+        assert not res.converged[1]
+        assert np.all(res.final_consensus_error == 0) and np.all(np.isnan(res.lambda2))
+        summary = res.summary()
+        assert summary.num_failed == 1 and summary.worst["status"] == "left_domain"
+        assert summary.status_counts == {"left_domain": 1, "successful": 2}
+    for method in ("vmap", "batched"):  # diffrax stops there; later saves are inf
+        assert np.isinf(results[method].final_ne_error[1])
+        assert results["vmap"].summary().worst["index"] == 1
+        np.testing.assert_allclose(
+            results[method].final_actions[[0, 2]],
+            results["linear"].final_actions[[0, 2]],
+            atol=1e-6,
+        )
+
+
+def test_summary_save_and_plots(linear_result, tmp_path):
+    res = linear_result
+    summary = res.save(tmp_path)
+    assert summary["num_trajectories"] == 5
+    assert summary["fraction_converged"] == float(np.mean(res.converged))
+    worst = int(np.argmax(res.final_ne_error))
+    assert summary["worst"]["index"] == worst
+    np.testing.assert_allclose(summary["worst"]["w0"], res.w0[worst])
+    np.testing.assert_allclose(summary["worst"]["adjacency"], nx.Graph.ring(5).adjacency)
+    q = summary["quantiles"]["final_ne_error"]
+    assert q[0] == res.final_ne_error.min() and q[-1] == res.final_ne_error.max()
+    assert json.loads((tmp_path / "summary.json").read_text())["method"] == "linear"
+    with np.load(tmp_path / "results.npz") as data:
+        np.testing.assert_array_equal(data["final_ne_error"], res.final_ne_error)
+        assert data["ne_error"].shape == (5, NUM_SAVES)
+    paths = res.save_plots(tmp_path)
+    assert {p.name for p in paths} == {"settling_histogram.png", "envelope.png"}
+    assert all(p.stat().st_size > 1000 for p in paths)
+
+
+_KILLED_RUN = """
+import sys, time
+import jax
+jax.config.update("jax_enable_x64", True)
+from nejax import _montecarlo
+sys.path.insert(0, {tests!r})
+from montecarlo_helpers import tiny_run
+
+original = _montecarlo._chunk
+def slow(*args, **kwargs):
+    out = original(*args, **kwargs)
+    time.sleep(0.4)  # a chunk that takes a while, so that the run is killed midway
+    return out
+_montecarlo._chunk = slow
+tiny_run(12, chunk_size=2, checkpoint={ckpt!r})
+print("finished")
+"""
+
+
+def test_checkpoint_resume_after_kill_is_bit_identical(tmp_path, monkeypatch):
+    ckpt = tmp_path / "ckpt"
+    script = _KILLED_RUN.format(tests=str(Path(__file__).parent), ckpt=str(ckpt))
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 90
+    while not (ckpt / "chunk_000001.npz").exists():
+        assert proc.poll() is None, proc.communicate()[1].decode()[-2000:]
+        assert time.monotonic() < deadline, "the checkpointed run wrote no chunk"
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = sorted(p.name for p in ckpt.glob("chunk_*.npz"))
+    assert 2 <= len(done) < 6, done
+    assert not list(ckpt.glob("*.tmp"))
+
+    computed = []
+    original = _montecarlo._chunk
+
+    def counting(problem, all_idx, w_all, lo, *args):
+        computed.append(lo)
+        return original(problem, all_idx, w_all, lo, *args)
+
+    monkeypatch.setattr(_montecarlo, "_chunk", counting)
+    resumed = tiny_run(12, chunk_size=2, checkpoint=ckpt)
+    assert len(computed) == 6 - len(done)
+    assert all(lo // 2 >= len(done) for lo in computed)
+    fresh = tiny_run(12, chunk_size=2)
+    for name in ("final_ne_error", "settling_time", "peak_ne_error", "final_consensus_error",
+                 "final_actions", "result", "outcome", "w0", "envelope", "worst_ne_error"):
+        np.testing.assert_array_equal(getattr(resumed, name), getattr(fresh, name), err_msg=name)
+    # Restarting with other arguments is refused.
+    with pytest.raises(ValueError, match="holds chunks of a run with different arguments"):
+        tiny_run(12, chunk_size=2, checkpoint=ckpt, tol=0.5)
+
+
+def test_errors(sensor):
+    game, agents, x_star = sensor
+    with pytest.raises(ValueError, match="`Box` bounds must broadcast together"):
+        nx.Box(jnp.zeros(2), jnp.ones(3))
+    with pytest.raises(ValueError, match="`Box` bounds must be finite"):
+        nx.Box(jnp.zeros(2), jnp.array([1.0, jnp.inf]))
+    with pytest.raises(ValueError, match="`Box` needs `low <= high`"):
+        nx.Box(jnp.ones(2), jnp.zeros(2))
+    with pytest.raises(ValueError, match="`Ball` needs a finite scalar `radius` >= 0"):
+        nx.Ball(jnp.zeros(2), -1.0)
+    with pytest.raises(ValueError, match="`edge_probability` must lie in"):
+        nx.RandomGraphs(1.5)
+    box = _box()
+
+    def call(W=box, n=3, **kw):
+        options = dict(t1=1.0, key=jax.random.PRNGKey(0), x_star=x_star, progress=False)
+        options.update(kw)
+        g = options.pop("game", game)
+        a = options.pop("agents", agents)
+        return nx.montecarlo(g, a, W, n, **options)
+
+    with pytest.raises(ValueError, match="`game` must be a `nejax.Game`"):
+        call(game=None)
+    with pytest.raises(ValueError, match="`agents` must be a `nejax.Agents`"):
+        call(agents=None)
+    with pytest.raises(ValueError, match="`method` must be one of"):
+        call(method="rk4")
+    with pytest.raises(ValueError, match="`num_saves` must be at least 2"):
+        call(num_saves=1)
+    with pytest.raises(ValueError, match="`t1` must be positive"):
+        call(t1=0.0)
+    with pytest.raises(ValueError, match="`tol` must be positive"):
+        call(tol=0.0)
+    with pytest.raises(ValueError, match="`n` is required"):
+        call(n=None)
+    with pytest.raises(ValueError, match="`key` is required to sample `W`"):
+        call(key=None)
+    with pytest.raises(ValueError, match="does not broadcast to the exosystem-state shape"):
+        call(W=nx.Box(jnp.zeros(3), jnp.ones(3)))
+    with pytest.raises(ValueError, match=r"`W` as an array must have shape \(n, N, q\)"):
+        call(W=np.zeros((3, 5)))
+    with pytest.raises(ValueError, match="but `W` holds 3 disturbances"):
+        call(W=np.zeros((3, 5, 2)), n=4)
+    with pytest.raises(ValueError, match="`W` holds NaN or inf"):
+        call(W=np.full((3, 5, 2), np.nan))
+    with pytest.raises(ValueError, match="`n` must be positive"):
+        call(n=0)
+    with pytest.raises(ValueError, match="`key` must be a PRNG key"):
+        call(key=jnp.zeros(3, jnp.uint32))
+    with pytest.raises(ValueError, match="`key` is required with `RandomGraphs`"):
+        call(W=np.zeros((3, 5, 2)), key=None, graphs=nx.RandomGraphs())
+    with pytest.raises(ValueError, match="`graphs` has 4 nodes but the game has 5"):
+        call(graphs=nx.Graph.ring(4))
+    two = nx.Graph.stack([nx.Graph.ring(5), nx.Graph(np.zeros((5, 5)))])
+    with pytest.raises(ValueError, match=r"`graphs\[1\]` is disconnected"):
+        call(graphs=two)
+    with pytest.raises(ValueError, match="`graphs` must be one graph or a stacked batch"):
+        call(graphs=nx.Graph(np.zeros((2, 2, 5, 5))))
+    with pytest.raises(ValueError, match="`graphs` must be None, a `Graph`"):
+        call(graphs="ring")
+    with pytest.raises(ValueError, match="`x_star` must have the game's profile shape"):
+        call(x_star=jnp.zeros(3))
+    with pytest.raises(ValueError, match="`chunk_size` must be a positive integer"):
+        call(chunk_size=0, method="vmap")
+    with pytest.raises(ValueError, match="`devices` must be a positive integer"):
+        call(devices=0, method="vmap")
+    with pytest.raises(ValueError, match="only 1 local device"):
+        call(devices=2, method="vmap")
+    with pytest.raises(ValueError, match="`method='batched'` with an implicit solver"):
+        call(method="batched", solver=diffrax.Kvaerno5())
+    def nonlinear(i, x):
+        return 0.25 * x[i, 0] ** 4 + x[i, 0] * jnp.sum(x)
+
+    with pytest.raises(ValueError, match="`method='linear'` needs an affine closed loop"):
+        nx.montecarlo(nx.Game(nonlinear, num_agents=2), nx.Agents(order=1),
+                      np.zeros((2, 2, 0)), t1=1.0, method="linear",
+                      x_star=jnp.zeros((2, 1)), progress=False)
+
+
+def test_more_processes_than_chunks_is_refused(sensor, monkeypatch):
+    monkeypatch.setattr(_montecarlo, "process_layout", lambda: (0, 3))
+    with pytest.raises(ValueError, match="3 processes but only 1 chunk"):
+        _run(sensor, n=2, method="linear")
+
+
+def test_cli_writes_results_and_plots(tmp_path):
+    from nejax._cli import main
+
+    out = tmp_path / "mc"
+    argv = ["montecarlo", "sensor_velocity_full", "-n", "5", "--out", str(out), "--quiet",
+            "--t1", "10", "--num-saves", "21", "--tol", "0.05"]
+    code = main(argv)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["num_trajectories"] == 5 and summary["method"] == "linear"
+    assert code == (0 if summary["fraction_converged"] == 1.0 else 1)
+    assert summary["fraction_converged"] == 1.0  # full information converges by t = 10
+    with np.load(out / "results.npz") as data:
+        assert data["w0"].shape == (5, 5, 2)
+        assert np.all(data["final_ne_error"] < 0.05)
+    assert {p.name for p in out.glob("*.png")} == {"settling_histogram.png", "envelope.png"}
+    assert main(["montecarlo", "no_such_scenario", "--out", str(out), "--quiet"]) == 2
+    assert main(["montecarlo", "sensor_velocity_full", "--spread", "-1", "--out", str(out)]) == 2
