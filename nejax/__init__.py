@@ -45,14 +45,14 @@ from ._solution import Solution as Solution, status_name as status_name
 from ._tune import (
     agents_from_gains as agents_from_gains,
     gain_parameters as gain_parameters,
-    observer_poles as observer_poles,
     GainParameters as GainParameters,
     integral_squared_error as integral_squared_error,
     integral_time_absolute_error as integral_time_absolute_error,
+    observer_poles as observer_poles,
     terminal_error as terminal_error,
     tune as tune,
-    tuning_loss_and_grad as tuning_loss_and_grad,
     TuneResult as TuneResult,
+    tuning_loss_and_grad as tuning_loss_and_grad,
 )
 
 

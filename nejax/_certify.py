@@ -23,7 +23,7 @@ import numpy as np
 from ._agent import Agents
 from ._closed_loop import ClosedLoop, LoopState
 from ._custom_types import Array, ArrayLike
-from ._game import Game, nash_equilibrium, pseudo_gradient
+from ._game import equilibrium_or_given, Game, pseudo_gradient
 from ._graph import Graph
 
 
@@ -615,14 +615,7 @@ def certify(
     if int(num_samples) < 1:
         raise ValueError(f"`num_samples` must be at least 1, got {num_samples}.")
     dtype = jnp.result_type(float)
-    if x_star is None:
-        x_star = nash_equilibrium(game)
-    x_star = jnp.asarray(x_star, dtype)
-    if x_star.shape != game.profile_shape:
-        raise ValueError(
-            f"`x_star` must have the game's profile shape {game.profile_shape}, got "
-            f"{x_star.shape}."
-        )
+    x_star = equilibrium_or_given(game, x_star, dtype)
     if not bool(jnp.all(jnp.isfinite(x_star))):
         raise ValueError("`x_star` holds NaN or inf.")
     lower, upper = _region_box(game, x_star, region)
@@ -781,8 +774,7 @@ def loop_jacobian(
     `LoopState`. Shares its compilation with `certify`.
     """
     loop = ClosedLoop(game, agents, graph)
-    if x_star is None:
-        x_star = nash_equilibrium(game)
-    equilibrium = loop.equilibrium(jnp.asarray(x_star, jnp.result_type(float)))
+    x_star = equilibrium_or_given(game, x_star, jnp.result_type(float))
+    equilibrium = loop.equilibrium(x_star)
     A, _ = _raw_jacobian(_all_pairs(loop), equilibrium)
     return A, equilibrium, ravel_pytree(equilibrium)[1]

@@ -322,6 +322,19 @@ def nash_equilibrium(
     return x_star
 
 
+def equilibrium_or_given(game: Game, x_star: Optional[ArrayLike], dtype) -> Array:
+    """`x_star` checked against the game's profile shape, or the NE when it is `None`."""
+    if x_star is None:
+        x_star = nash_equilibrium(game)
+    x_star = jnp.asarray(x_star, dtype)
+    if x_star.shape != game.profile_shape:
+        raise ValueError(
+            f"`x_star` must have the game's profile shape {game.profile_shape}, got "
+            f"{x_star.shape}."
+        )
+    return x_star
+
+
 @eqx.filter_jit
 def _newton(game: Game, x0: Array, rtol: float, atol: float, max_steps: int):
     def residual(x, _):

@@ -21,7 +21,7 @@ import numpy as np
 from ._agent import Agents
 from ._closed_loop import ClosedLoop, LoopState
 from ._custom_types import Array, ArrayLike, RealScalarLike
-from ._game import cost_values, Game, nash_equilibrium
+from ._game import cost_values, equilibrium_or_given, Game
 from ._graph import algebraic_connectivity, Graph, is_connected
 from ._linear import (
     affine_parts,
@@ -1043,14 +1043,7 @@ def montecarlo(
 
     rep_loop = ClosedLoop(game, agents, rep_graph)
     template = rep_loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0)
-    if x_star is None:
-        x_star = nash_equilibrium(game)
-    x_star = jnp.asarray(x_star, dtype)
-    if x_star.shape != game.profile_shape:
-        raise ValueError(
-            f"`x_star` must have the game's profile shape {game.profile_shape}, got "
-            f"{x_star.shape}."
-        )
+    x_star = equilibrium_or_given(game, x_star, dtype)
     solver = diffrax.Tsit5() if solver is None else solver
     state_size = int(ravel_pytree(template)[0].shape[0])
     method = _resolve_method(method, rep_loop, template, solver, state_size, max_linear_size)

@@ -11,7 +11,7 @@ import numpy as np
 from ._agent import Agents
 from ._closed_loop import ClosedLoop, LoopState
 from ._custom_types import ArrayLike, RealScalarLike
-from ._game import cost_values, Game, nash_equilibrium, pseudo_gradient
+from ._game import cost_values, equilibrium_or_given, Game, pseudo_gradient
 from ._graph import Graph
 from ._solution import (
     OUTCOME_DIVERGED,
@@ -94,14 +94,7 @@ def simulate(
         if ts.ndim != 1:
             raise ValueError(f"`ts` must be a 1-d array of save times, got {ts.shape}.")
         relative = False
-    if x_star is None:
-        x_star = nash_equilibrium(game)
-    x_star = jnp.asarray(x_star, dtype)
-    if x_star.shape != game.profile_shape:
-        raise ValueError(
-            f"`x_star` must have the game's profile shape {game.profile_shape}, got "
-            f"{x_star.shape}."
-        )
+    x_star = equilibrium_or_given(game, x_star, dtype)
     solver = diffrax.Tsit5() if solver is None else solver
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     return _solve(

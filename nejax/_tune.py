@@ -425,7 +425,7 @@ def tune(
     graphs: Union[None, Graph, Callable[[Array], Graph]] = None,
     loss: Union[str, Callable[[Solution], Array]] = "ise",
     optimizer: Optional[optax.GradientTransformation] = None,
-    batch_size: Optional[int] = None,
+    batch_size: Optional[int] = 16,
     resample: bool = True,
     validation: Any = None,
     validation_size: int = 64,
@@ -476,7 +476,7 @@ def tune(
       ($\\int t \\|x - x^*\\| dt$), `"terminal"` ($\\|x(t_1) - x^*\\|^2$) or a callable
       on one `Solution` returning a scalar.
     - `optimizer`: any `optax.GradientTransformation` (default `optax.adam(1e-2)`).
-    - `batch_size`: how many $w(0)$ a `.sample` object draws per step.
+    - `batch_size`: how many $w(0)$ a `.sample` object draws per step (default 16).
     - `resample`: draw a fresh batch every step (samplers only).
     - `validation`: held-out $w(0)$: an array `(V, N, q)` or a sampler; default
       `validation_size` draws from `W` with a key disjoint from the training keys

@@ -334,7 +334,7 @@ def test_tune_errors():
             return jnp.zeros((n, 2, 1))
 
     with pytest.raises(ValueError, match="is a sampler: pass `batch_size`"):
-        nx.tune(game, agents, WSet(), steps=1, key=key, t1=1.0)
+        nx.tune(game, agents, WSet(), steps=1, key=key, t1=1.0, batch_size=None)
     with pytest.raises(ValueError, match="`graphs` must be None, a `nejax.Graph`"):
         nx.tune(game, agents, w, steps=1, key=key, t1=1.0, validation=w, graphs="ring")
     with pytest.raises(ValueError, match="`graphs` have 3 nodes but the game has 2"):
