@@ -36,7 +36,7 @@ from ._agent import Agents
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, Float, Int
 from ._disturbance import Exosystem, observer_gain
-from ._game import Game, nash_equilibrium
+from ._game import equilibrium_or_given, Game
 from ._graph import Graph, is_connected
 from ._simulate import simulate
 from ._solution import Solution
@@ -524,9 +524,7 @@ def tune(
     )
     initial_agents = agents_from_gains(params0, agents)
     shape = (n_a, agents.exosystem_size)
-    if x_star is None:
-        x_star = nash_equilibrium(game)
-    x_star = jnp.asarray(x_star, jnp.result_type(float))
+    x_star = equilibrium_or_given(game, x_star, jnp.result_type(float))
     key_train, key_val = jax.random.split(key)
     if validation is None and not _is_sampler(W):
         raise ValueError(
@@ -772,8 +770,7 @@ def tuning_loss_and_grad(
     agents = agents.broadcast(n_a)
     graph_batch = _draw_graphs(graphs, None, n_a)
     w0s = jnp.asarray(w0s, jnp.result_type(float))
-    if x_star is None:
-        x_star = nash_equilibrium(game)
+    x_star = equilibrium_or_given(game, x_star, jnp.result_type(float))
     options = _options(
         t1,
         x0,
