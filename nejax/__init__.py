@@ -27,19 +27,18 @@ from ._graph import (
     is_connected as is_connected,
     laplacian as laplacian,
 )
-from ._montecarlo import (
-    Ball as Ball,
-    Box as Box,
-    montecarlo as montecarlo,
+from ._checkpoint import CheckpointError as CheckpointError
+from ._montecarlo import montecarlo as montecarlo
+from ._montecarlo_result import (
     MonteCarloResult as MonteCarloResult,
     MonteCarloSummary as MonteCarloSummary,
-    RandomGraphs as RandomGraphs,
 )
 from ._plot import (
     plot_graph as plot_graph,
     plot_osnr as plot_osnr,
     plot_sensor as plot_sensor,
 )
+from ._sets import Ball as Ball, Box as Box, RandomGraphs as RandomGraphs
 from ._simulate import simulate as simulate
 from ._solution import Solution as Solution, status_name as status_name
 from ._tune import (

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import nejax as nx
-from nejax import _montecarlo
+from nejax import _montecarlo, _strategies
 
 
 T1 = 10.0
@@ -106,8 +106,8 @@ def test_settling_time_definition(sensor, linear_result):
 
 
 def test_chunks_compile_once_and_do_not_change_results(sensor, linear_result, monkeypatch):
-    counted = eqx.debug.assert_max_traces(_montecarlo._compute_chunk, max_traces=1)
-    monkeypatch.setattr(_montecarlo, "_compute_chunk", counted)
+    counted = eqx.debug.assert_max_traces(_strategies.compute_chunk, max_traces=1)
+    monkeypatch.setattr(_strategies, "compute_chunk", counted)
     chunked = _run(sensor, method="linear", chunk_size=2, keep_ne_error=True)
     # A second run with other disturbances reuses the same compilation.
     other = _run(sensor, method="linear", chunk_size=2, key=jax.random.PRNGKey(7))
@@ -236,9 +236,9 @@ def test_checkpoint_resume_after_kill_is_bit_identical(tmp_path, monkeypatch):
     computed = []
     original = _montecarlo._chunk
 
-    def counting(problem, all_idx, w_all, lo, *args):
+    def counting(problem, w_all, lo, *args):
         computed.append(lo)
-        return original(problem, all_idx, w_all, lo, *args)
+        return original(problem, w_all, lo, *args)
 
     monkeypatch.setattr(_montecarlo, "_chunk", counting)
     resumed = tiny_run(12, chunk_size=2, checkpoint=ckpt)
@@ -249,7 +249,7 @@ def test_checkpoint_resume_after_kill_is_bit_identical(tmp_path, monkeypatch):
                  "final_actions", "result", "outcome", "w0", "envelope", "worst_ne_error"):
         np.testing.assert_array_equal(getattr(resumed, name), getattr(fresh, name), err_msg=name)
     # Restarting with other arguments is refused.
-    with pytest.raises(ValueError, match="holds chunks of a run with different arguments"):
+    with pytest.raises(ValueError, match="holds chunks of a different run"):
         tiny_run(12, chunk_size=2, checkpoint=ckpt, tol=0.5)
 
 

@@ -21,7 +21,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp, numpy as np
 import nejax as nx
-from nejax import _montecarlo, _sharding
+from nejax import _montecarlo, _sharding, _strategies
 sys.path.insert(0, {tests!r})
 from montecarlo_helpers import tiny_run
 """
@@ -60,7 +60,7 @@ def test_shard_map_over_two_cpu_devices():
     def spy(fn, num_devices):
         used.append(num_devices)
         return original(fn, num_devices)
-    _montecarlo.shard_over_batch = spy
+    _strategies.shard_over_batch = spy
     assert jax.local_device_count() == 2
     one = tiny_run(devices=1, chunk_size=4)
     two = tiny_run(chunk_size=3)  # rounded up to 4, a multiple of the devices
@@ -100,9 +100,9 @@ def test_two_processes_match_one(tmp_path):
     body = f"""
     computed = []
     original = _montecarlo._chunk
-    def counting(problem, all_idx, w_all, lo, *args):
+    def counting(problem, w_all, lo, *args):
         computed.append(lo)
-        return original(problem, all_idx, w_all, lo, *args)
+        return original(problem, w_all, lo, *args)
     _montecarlo._chunk = counting
     res = tiny_run(chunk_size=2)
     np.savez({str(tmp_path)!r} + f"/process{{pid}}.npz", computed=np.array(computed),

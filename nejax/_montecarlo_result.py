@@ -1,0 +1,308 @@
+"""What `montecarlo` returns: per-trajectory results, their summary, plots and files."""
+
+from collections.abc import Sequence
+import json
+import os
+from pathlib import Path
+from typing import Any, Optional, Union
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._graph import Graph
+from ._sets import RandomGraphs
+from ._solution import OUTCOME_NAMES, OUTCOME_SUCCESSFUL, status_name
+
+
+_SUCCESS = int(diffrax.RESULTS.successful._value)
+
+
+
+class MonteCarloSummary(eqx.Module):
+    """Summary statistics of a `MonteCarloResult` (plain Python numbers).
+
+    - `num_trajectories`, `fraction_converged` (solver succeeded and settled),
+      `num_failed` (solver status not successful), `status_counts`.
+    - `quantiles`: for `final_ne_error`, `settling_time`, `peak_ne_error`,
+      `final_consensus_error`: the values at `quantile_levels` (NaN counted as $+\\infty$).
+    - `worst`: the trajectory with the largest final NE error: its `index`, `w0`,
+      `final_ne_error`, `settling_time`, `status`, `lambda2` and `adjacency` (`None` in
+      full information).
+    """
+
+    num_trajectories: int
+    fraction_converged: float
+    num_failed: int
+    status_counts: dict
+    quantile_levels: tuple
+    quantiles: dict
+    worst: dict
+    tol: float
+    method: str
+
+    def to_dict(self) -> dict:
+        return {
+            "num_trajectories": self.num_trajectories,
+            "fraction_converged": self.fraction_converged,
+            "num_failed": self.num_failed,
+            "status_counts": self.status_counts,
+            "quantile_levels": list(self.quantile_levels),
+            "quantiles": self.quantiles,
+            "worst": self.worst,
+            "tol": self.tol,
+            "method": self.method,
+        }
+
+
+class MonteCarloResult(eqx.Module):
+    """Per-trajectory results of `montecarlo`, as numpy arrays (`n` trajectories, `T`
+    save times).
+
+    - `w0`: the initial exosystem states used, shape `(n, N, q)`.
+    - `final_ne_error`: $\\|x(t_1) - x^*\\|$; `peak_ne_error`: $\\max_t \\|x(t) - x^*\\|$
+      over the save times; `settling_time`: the first save time after which the NE
+      error stays below `tol` ($+\\infty$ if never); `final_consensus_error` (zero in
+      full information). All shape `(n,)`.
+    - `final_actions`: $x(t_1)$, shape `(n, *profile)`.
+    - `result`: diffrax's `RESULTS` code per trajectory (`succeeded`, `status`).
+    - `lambda2`: $\\lambda_2(L)$ of each trajectory's graph (NaN in full information).
+    - `ts`: the save times; `envelope`: shape `(3, T)`, the minimum, geometric mean
+      and maximum of the NE error over all trajectories at each save time;
+      `worst_ne_error`: the NE error over time of the trajectory with the largest
+      final error; `ne_error`: every trajectory's NE error, shape `(n, T)`, only with
+      `keep_ne_error=True` (else `None`).
+    - `method`: the integration method used (`"linear"`, `"vmap"` or `"batched"`);
+      `tol`; `graphs`: the graph spec; `wall_time`: seconds spent.
+    """
+
+    w0: np.ndarray
+    final_ne_error: np.ndarray
+    settling_time: np.ndarray
+    peak_ne_error: np.ndarray
+    final_consensus_error: np.ndarray
+    final_actions: np.ndarray
+    result: np.ndarray
+    outcome: np.ndarray
+    lambda2: np.ndarray
+    ts: np.ndarray
+    envelope: np.ndarray
+    worst_ne_error: np.ndarray
+    ne_error: Optional[np.ndarray]
+    tol: float = eqx.field(static=True)
+    method: str = eqx.field(static=True)
+    graphs: Any
+    graph_key: Optional[np.ndarray]
+    wall_time: float = eqx.field(static=True)
+
+    @property
+    def num_trajectories(self) -> int:
+        return int(self.final_ne_error.shape[0])
+
+    @property
+    def succeeded(self) -> np.ndarray:
+        """Per trajectory: the solve finished normally (`status == "successful"`)."""
+        return (self.outcome == OUTCOME_SUCCESSFUL) & (self.result == _SUCCESS)
+
+    @property
+    def converged(self) -> np.ndarray:
+        """Per trajectory: succeeded and settled below `tol` by $t_1$."""
+        return self.succeeded & np.isfinite(self.settling_time)
+
+    @property
+    def status(self) -> np.ndarray:
+        """Per trajectory: `"successful"`, `"max_steps_reached"`, `"diverged"`,
+        `"left_domain"`, ... (the names of `Solution.status`)."""
+        return np.array(
+            [_status(c, o) for c, o in zip(self.result, self.outcome)], dtype=object
+        )
+
+    def graph(self, i: int) -> Optional[Graph]:
+        """The graph trajectory `i` ran on (`None` in full information)."""
+        return _graph_of(self.graphs, self.graph_key, int(i))
+
+    def summary(
+        self, quantile_levels: Sequence[float] = (0.0, 0.05, 0.5, 0.95, 1.0)
+    ) -> MonteCarloSummary:
+        levels = tuple(float(q) for q in quantile_levels)
+
+        def quant(x):
+            x = np.where(np.isnan(x), np.inf, x)
+            return [float(v) for v in np.quantile(x, levels, method="inverted_cdf")]
+
+        metrics = {
+            name: quant(getattr(self, name))
+            for name in (
+                "final_ne_error",
+                "settling_time",
+                "peak_ne_error",
+                "final_consensus_error",
+            )
+        }
+        final = np.where(np.isnan(self.final_ne_error), np.inf, self.final_ne_error)
+        i = int(np.argmax(final))
+        g = self.graph(i)
+        worst = {
+            "index": i,
+            "w0": self.w0[i].tolist(),
+            "final_ne_error": float(self.final_ne_error[i]),
+            "settling_time": float(self.settling_time[i]),
+            "peak_ne_error": float(self.peak_ne_error[i]),
+            "status": _status(self.result[i], self.outcome[i]),
+            "lambda2": float(self.lambda2[i]),
+            "adjacency": None if g is None else np.asarray(g.adjacency).tolist(),
+        }
+        names, counts = np.unique(self.status.astype(str), return_counts=True)
+        return MonteCarloSummary(
+            num_trajectories=self.num_trajectories,
+            fraction_converged=float(np.mean(self.converged)),
+            num_failed=int(np.sum(~self.succeeded)),
+            status_counts={str(k): int(v) for k, v in zip(names, counts)},
+            quantile_levels=levels,
+            quantiles=metrics,
+            worst=worst,
+            tol=self.tol,
+            method=self.method,
+        )
+
+    def save(self, out_dir: Union[str, os.PathLike]) -> dict:
+        """Write `results.npz` (every per-trajectory array) and `summary.json` to
+        `out_dir`; returns the summary as a dict."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        arrays = {
+            name: getattr(self, name)
+            for name in (
+                "w0",
+                "final_ne_error",
+                "settling_time",
+                "peak_ne_error",
+                "final_consensus_error",
+                "final_actions",
+                "result",
+                "outcome",
+                "lambda2",
+                "ts",
+                "envelope",
+                "worst_ne_error",
+            )
+        }
+        if self.ne_error is not None:
+            arrays["ne_error"] = self.ne_error
+        np.savez(out / "results.npz", **arrays)
+        summary = self.summary().to_dict()
+        summary["wall_time_s"] = self.wall_time
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+        return summary
+
+    # Plots (matplotlib, imported lazily).
+
+    def plot_settling_histogram(self, ax=None):
+        """Histogram of the finite settling times; the count that never settled is in
+        the title."""
+        ax = _axes(ax)
+        finite = np.isfinite(self.settling_time)
+        ax.hist(self.settling_time[finite], bins=min(50, max(5, int(finite.sum() ** 0.5))))
+        ax.set_xlabel("settling time")
+        ax.set_ylabel("trajectories")
+        ax.set_title(
+            f"settling below {self.tol:g}: {finite.sum()} / {finite.size} "
+            f"({finite.size - finite.sum()} never)"
+        )
+        return ax
+
+    def plot_settling_vs_lambda2(self, ax=None):
+        """Settling time against $\\lambda_2(L)$ of each trajectory's graph."""
+        ax = _axes(ax)
+        finite = np.isfinite(self.settling_time)
+        ax.scatter(self.lambda2[finite], self.settling_time[finite], s=6, label="settled")
+        if (~finite).any():
+            top = np.nanmax(self.settling_time[finite]) if finite.any() else 1.0
+            ax.scatter(
+                self.lambda2[~finite],
+                np.full((~finite).sum(), top),
+                s=10,
+                marker="x",
+                color="red",
+                label="never settled",
+            )
+            ax.legend()
+        ax.set_xlabel(r"$\lambda_2(L)$")
+        ax.set_ylabel("settling time")
+        return ax
+
+    def plot_envelope(self, ax=None):
+        """Minimum, geometric mean and maximum NE error over the batch, against time,
+        with the worst trajectory."""
+        ax = _axes(ax)
+        lo, mid, hi = self.envelope
+        tiny = np.finfo(float).tiny
+        ax.fill_between(self.ts, np.maximum(lo, tiny), np.maximum(hi, tiny), alpha=0.3, label="min-max")
+        ax.plot(self.ts, np.maximum(mid, tiny), label="geometric mean")
+        ax.plot(self.ts, np.maximum(self.worst_ne_error, tiny), "--", label="worst trajectory")
+        ax.axhline(self.tol, color="k", lw=0.8, ls=":", label="tol")
+        ax.set_yscale("log")
+        ax.set_xlabel("t")
+        ax.set_ylabel(r"$\|x(t) - x^*\|$")
+        ax.legend()
+        return ax
+
+    def save_plots(self, out_dir: Union[str, os.PathLike]) -> list[Path]:
+        """Write `settling_histogram.png`, `envelope.png` and (when graphs vary)
+        `settling_vs_lambda2.png` to `out_dir`."""
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        plots = [("settling_histogram", self.plot_settling_histogram), ("envelope", self.plot_envelope)]
+        if self.graphs is not None and not isinstance(self.graphs, Graph):
+            plots.append(("settling_vs_lambda2", self.plot_settling_vs_lambda2))
+        elif isinstance(self.graphs, Graph) and self.graphs.adjacency.ndim == 3:
+            plots.append(("settling_vs_lambda2", self.plot_settling_vs_lambda2))
+        paths = []
+        for name, fn in plots:
+            fig, ax = plt.subplots(figsize=(6, 4))
+            fn(ax)
+            fig.tight_layout()
+            path = out / f"{name}.png"
+            fig.savefig(path, dpi=120)
+            plt.close(fig)
+            paths.append(path)
+        return paths
+
+
+def _status(result, outcome) -> str:
+    return OUTCOME_NAMES.get(int(outcome)) or status_name(result)
+
+
+def _axes(ax):
+    if ax is None:
+        import matplotlib.pyplot as plt
+
+        _, ax = plt.subplots()
+    return ax
+
+
+def _json_default(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+def _graph_of(graphs, graph_key, i) -> Optional[Graph]:
+    """Trajectory `i`'s graph, concretely (host side)."""
+    if graphs is None:
+        return None
+    if isinstance(graphs, RandomGraphs):
+        key = jax.random.fold_in(jnp.asarray(graph_key[:2], jnp.uint32), i)
+        g = Graph.random(int(graph_key[2]), key=key, edge_probability=graphs.edge_probability)
+        return Graph(np.asarray(g.adjacency))
+    if graphs.adjacency.ndim == 3:
+        return Graph(np.asarray(graphs.adjacency[i % graphs.adjacency.shape[0]]))
+    return graphs

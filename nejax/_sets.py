@@ -1,0 +1,107 @@
+"""Sets of initial exosystem states $w(0)$ and families of graphs for Monte-Carlo runs."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._custom_types import Array, ArrayLike, RealScalarLike
+from ._validate import finite_array, is_traced, real
+
+
+class Box(eqx.Module):
+    """The box $\\{w : \\mathrm{low} \\le w \\le \\mathrm{high}\\}$ of initial exosystem
+    states, sampled uniformly.
+
+    **Arguments:**
+
+    - `low`, `high`: bounds broadcastable to the exosystem-state shape `(N, q)`
+      (`q` the largest exosystem size; padded entries are ignored by the dynamics).
+    """
+
+    low: Array
+    high: Array
+
+    def __init__(self, low: ArrayLike, high: ArrayLike):
+        dtype = jnp.result_type(float)
+        if is_traced((low, high)):
+            self.low, self.high = jnp.asarray(low, dtype), jnp.asarray(high, dtype)
+            return
+        lo = finite_array("Box: `low`", low)
+        hi = finite_array("Box: `high`", high)
+        try:
+            np.broadcast_shapes(lo.shape, hi.shape)
+        except ValueError:
+            raise ValueError(
+                f"`Box` bounds `low` and `high` must broadcast together, got shapes "
+                f"{lo.shape} and {hi.shape}."
+            ) from None
+        if np.any(lo > hi):
+            raise ValueError(
+                "`Box` needs `low <= high` in every entry; swap the bounds where "
+                "`low > high`."
+            )
+        self.low = jnp.asarray(lo, dtype)
+        self.high = jnp.asarray(hi, dtype)
+
+    def sample(self, key: Array, num: int, shape: tuple[int, ...]) -> Array:
+        """`num` uniform samples of shape `shape`."""
+        low = jnp.broadcast_to(self.low, shape)
+        high = jnp.broadcast_to(self.high, shape)
+        u = jax.random.uniform(key, (num,) + shape, low.dtype)
+        return low[None] + (high - low)[None] * u
+
+
+class Ball(eqx.Module):
+    """The Euclidean ball $\\{w : \\|w - \\mathrm{center}\\| \\le \\mathrm{radius}\\}$ of
+    initial exosystem states (the norm over all `N q` entries), sampled uniformly.
+
+    **Arguments:**
+
+    - `center`: broadcastable to the exosystem-state shape `(N, q)`.
+    - `radius`: a non-negative scalar.
+    """
+
+    center: Array
+    radius: Array
+
+    def __init__(self, center: ArrayLike, radius: RealScalarLike):
+        dtype = jnp.result_type(float)
+        if is_traced((center, radius)):
+            self.center, self.radius = jnp.asarray(center, dtype), jnp.asarray(radius, dtype)
+            return
+        center = finite_array("Ball: `center`", center)
+        radius = real("Ball: `radius`", radius, minimum=0.0)
+        self.center = jnp.asarray(center, dtype)
+        self.radius = jnp.asarray(radius, dtype)
+
+    def sample(self, key: Array, num: int, shape: tuple[int, ...]) -> Array:
+        """`num` uniform samples of shape `shape`."""
+        center = jnp.broadcast_to(self.center, shape)
+        k_dir, k_rad = jax.random.split(key)
+        axes = tuple(range(1, len(shape) + 1))
+        direction = jax.random.normal(k_dir, (num,) + shape, center.dtype)
+        direction = direction / jnp.sqrt(jnp.sum(direction**2, axis=axes, keepdims=True))
+        size = int(np.prod(shape))
+        rho = self.radius * jax.random.uniform(k_rad, (num,), center.dtype) ** (1.0 / size)
+        return center[None] + rho.reshape((num,) + (1,) * len(shape)) * direction
+
+
+class RandomGraphs(eqx.Module):
+    """A seeded family of random connected graphs, one drawn per trajectory with
+    `Graph.random(N, key=fold_in(key, i), edge_probability=...)`."""
+
+    edge_probability: float = eqx.field(static=True, default=0.3)
+
+    def __check_init__(self):
+        p = real("RandomGraphs: `edge_probability`", self.edge_probability, minimum=0.0)
+        if p > 1.0:
+            raise ValueError(
+                f"RandomGraphs: `edge_probability` must lie in [0, 1], got {p:g}."
+            )
+
+
+@eqx.filter_jit
+def sample_w(W, key, num: int, shape: tuple[int, ...]) -> Array:
+    """`num` samples of `W` (a `Box` or a `Ball`) of shape `shape`, in one compiled call."""
+    return W.sample(key, num, shape)

@@ -1,0 +1,482 @@
+"""The three ways `montecarlo` integrates a chunk of trajectories (`linear`, `vmap`,
+`batched`), as one compiled function of the problem and the chunk."""
+
+from typing import Optional
+
+import diffrax
+import equinox as eqx
+import jax
+from jax.flatten_util import ravel_pytree
+import jax.numpy as jnp
+import numpy as np
+
+from ._agent import Agents
+from ._closed_loop import ClosedLoop, LoopState
+from ._custom_types import Array
+from ._game import cost_values, Game
+from ._graph import algebraic_connectivity, Graph
+from ._linear import (
+    affine_parts,
+    augmented_matrix,
+    flat_vector_field,
+    is_affine,
+    propagate,
+)
+from ._sharding import shard_over_batch
+from ._solution import (
+    OUTCOME_DIVERGED,
+    OUTCOME_LEFT_DOMAIN,
+    OUTCOME_SOLVER,
+    OUTCOME_SUCCESSFUL,
+)
+
+
+SUCCESS = int(diffrax.RESULTS.successful._value)
+METHODS = ("auto", "linear", "vmap", "batched")
+
+
+# The problem as one pytree: arrays are traced, everything else is static.
+
+
+class Problem(eqx.Module):
+    game: Game
+    agents: Agents
+    graph: Optional[Graph]
+    graph_mode: str = eqx.field(static=True)  # none | fixed | stacked | random
+    edge_probability: float = eqx.field(static=True)
+    graph_key: Optional[Array]
+    template: LoopState  # the initial state with w(0) = 0
+    x_star: Array  # flat
+    ts: Array
+    tol: Array
+    method: str = eqx.field(static=True)
+    solver: diffrax.AbstractSolver
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    num_devices: int = eqx.field(static=True)
+    divergence_bound: Optional[Array]
+    check_domain: bool = eqx.field(static=True, default=True)
+
+
+
+def graph_for(problem: Problem, idx) -> Optional[Graph]:
+    """Trajectory `idx`'s graph, inside the trace."""
+    mode = problem.graph_mode
+    if mode == "none":
+        return None
+    if mode == "fixed":
+        return problem.graph
+    if mode == "stacked":
+        count = problem.graph.adjacency.shape[0]
+        return jax.tree_util.tree_map(lambda a: a[idx % count], problem.graph)
+    key = jax.random.fold_in(problem.graph_key[:2], idx)
+    return Graph.random(
+        problem.game.num_agents, key=key, edge_probability=problem.edge_probability
+    )
+
+
+def loop_for(problem: Problem, idx) -> ClosedLoop:
+    return ClosedLoop(problem.game, problem.agents, graph_for(problem, idx))
+
+
+def _lambda2(problem: Problem, loop: ClosedLoop) -> Array:
+    if loop.graph is None:
+        return jnp.asarray(jnp.nan, problem.ts.dtype)
+    return algebraic_connectivity(loop.graph)
+
+
+def _with_w(template: LoopState, w: Array) -> LoopState:
+    return eqx.tree_at(lambda s: s.exosystem, template, w)
+
+
+def _ne_error(problem: Problem, loop: ClosedLoop, y: LoopState) -> Array:
+    x = loop.game.padded_to_flat(y.actions)
+    return jnp.linalg.norm(x - problem.x_star)
+
+
+def _final_actions(loop: ClosedLoop, y: LoopState) -> Array:
+    return loop.game.to_profile(loop.game.padded_to_flat(y.actions))
+
+
+def _consensus_vector(loop: ClosedLoop, y: LoopState) -> Array:
+    """The vector whose norm is `ClosedLoop.consensus_error` (linear in the state)."""
+    if y.estimates is None:
+        return jnp.zeros((1,), y.actions.dtype)
+    pred = loop.game.padded_to_flat(loop.predictions(y))
+    return (loop.stacked_predictions(y) - pred[None, :]).reshape(-1)
+
+
+# ----------------------------------------------------------------------------------
+# Sub-batch computations: each maps (problem, (idx, w)) to per-trajectory outputs
+# `ne` (B, T), `consensus` (B,), `actions` (B, *profile), `code` (B,), `lambda2` (B,).
+
+
+def _events(problem: Problem, y0_scale):
+    """The same stop conditions as `simulate`: a cost not finite at the actions
+    (left the domain), or a state beyond the divergence bound (diverged)."""
+    if problem.divergence_bound is None:
+        return None, None
+    game = problem.game
+    bound = problem.divergence_bound * (y0_scale + jnp.max(jnp.abs(problem.x_star)))
+
+    def left_domain(y):
+        x = game.to_profile(game.padded_to_flat(y.actions))
+        return ~jnp.all(jnp.isfinite(cost_values(game, x)))
+
+    def diverged(y):
+        size = jnp.stack(
+            [jnp.max(jnp.abs(v), initial=0.0) for v in jax.tree_util.tree_leaves(y)]
+        )
+        return ~jnp.all(size <= bound)
+
+    return left_domain, diverged
+
+
+def _y_scale(y) -> Array:
+    return 1.0 + jnp.max(
+        jnp.stack([jnp.max(jnp.abs(v), initial=0.0) for v in jax.tree_util.tree_leaves(y)])
+    )
+
+
+def _outcome(result, event_mask) -> Array:
+    ok = result == diffrax.RESULTS.successful
+    outcome = jnp.where(ok, OUTCOME_SUCCESSFUL, OUTCOME_SOLVER)
+    if event_mask is not None:
+        domain_hit, diverged_hit = event_mask
+        outcome = jnp.where(diverged_hit, OUTCOME_DIVERGED, outcome)
+        outcome = jnp.where(domain_hit, OUTCOME_LEFT_DOMAIN, outcome)
+    return outcome.astype(jnp.int32)
+
+
+def _diffrax_one(problem: Problem, idx, w):
+    loop = loop_for(problem, idx)
+    y0 = _with_w(problem.template, w)
+    ts = problem.ts
+    saveat = diffrax.SaveAt(
+        subs=[
+            diffrax.SubSaveAt(ts=ts, fn=lambda t, y, a: _ne_error(problem, loop, y)),
+            diffrax.SubSaveAt(t1=True),
+        ]
+    )
+    left_domain, diverged = _events(problem, _y_scale(y0))
+    event = None
+    if left_domain is not None:
+        event = diffrax.Event(
+            (lambda t, y, a, **kw: left_domain(y), lambda t, y, a, **kw: diverged(y))
+        )
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(loop.vector_field),
+        problem.solver,
+        ts[0],
+        ts[-1],
+        None,
+        y0,
+        saveat=saveat,
+        stepsize_controller=diffrax.PIDController(rtol=problem.rtol, atol=problem.atol),
+        max_steps=problem.max_steps,
+        throw=False,
+        event=event,
+    )
+    ne, y1 = sol.ys
+    y1 = jax.tree_util.tree_map(lambda a: a[-1], y1)
+    return dict(
+        ne=ne,
+        consensus=jnp.linalg.norm(_consensus_vector(loop, y1)),
+        actions=_final_actions(loop, y1),
+        code=jnp.asarray(sol.result._value, jnp.int32),
+        outcome=_outcome(sol.result, sol.event_mask if event is not None else None),
+        lambda2=_lambda2(problem, loop),
+    )
+
+
+def _vmap_batch(problem: Problem, batch):
+    idx, w = batch
+    return jax.vmap(lambda i, wi: _diffrax_one(problem, i, wi))(idx, w)
+
+
+def _batch_max_rms(tree) -> Array:
+    """Step-size control norm for a batch carried in the state: the worst element's
+    RMS norm, so every trajectory meets the tolerance."""
+    leaves = [x.reshape(x.shape[0], -1) for x in jax.tree_util.tree_leaves(tree)]
+    flat = jnp.concatenate(leaves, axis=1)
+    return jnp.max(jnp.sqrt(jnp.mean(flat**2, axis=1)))
+
+
+def _batched_state(problem: Problem, batch):
+    idx, w = batch
+    game, agents = problem.game, problem.agents
+    varying = problem.graph_mode in ("stacked", "random")
+    base = loop_for(problem, idx[0])
+    if varying:
+        graphs = jax.vmap(lambda i: graph_for(problem, i))(idx)
+
+        def field(t, ys, args):
+            return jax.vmap(
+                lambda g, y: ClosedLoop(game, agents, g).vector_field(t, y)
+            )(graphs, ys)
+
+        lambda2 = jax.vmap(algebraic_connectivity)(graphs)
+    else:
+
+        def field(t, ys, args):
+            return jax.vmap(lambda y: base.vector_field(t, y))(ys)
+
+        lambda2 = jnp.broadcast_to(_lambda2(problem, base), idx.shape)
+
+    def save_ne(t, ys, args):
+        return jax.vmap(lambda y: _ne_error(problem, base, y))(ys)
+
+    y0 = jax.vmap(lambda wi: _with_w(problem.template, wi))(w)
+    saveat = diffrax.SaveAt(
+        subs=[diffrax.SubSaveAt(ts=problem.ts, fn=save_ne), diffrax.SubSaveAt(t1=True)]
+    )
+    scales = jax.vmap(_y_scale)(y0)
+    left_domain, diverged = _events(problem, jnp.zeros((), scales.dtype))
+    event = None
+    if left_domain is not None:
+        # One solve for the chunk: stop at the first bad trajectory; the chunk is
+        # then rerun with `vmap` so that only that trajectory is marked.
+        def any_left(t, ys, a, **kw):
+            return jnp.any(jax.vmap(left_domain)(ys))
+
+        def any_diverged(t, ys, a, **kw):
+            bound = problem.divergence_bound * (scales + jnp.max(jnp.abs(problem.x_star)))
+            size = jnp.stack(
+                [jnp.max(jnp.abs(v.reshape(v.shape[0], -1)), axis=1, initial=0.0) for v in jax.tree_util.tree_leaves(ys)]
+            )
+            return ~jnp.all(size <= bound[None, :])
+
+        event = diffrax.Event((any_left, any_diverged))
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        problem.solver,
+        problem.ts[0],
+        problem.ts[-1],
+        None,
+        y0,
+        saveat=saveat,
+        stepsize_controller=diffrax.PIDController(
+            rtol=problem.rtol, atol=problem.atol, norm=_batch_max_rms
+        ),
+        max_steps=problem.max_steps,
+        throw=False,
+        event=event,
+    )
+    ne, y1 = sol.ys
+    y1 = jax.tree_util.tree_map(lambda a: a[-1], y1)
+    outcome = _outcome(sol.result, sol.event_mask if event is not None else None)
+    return dict(
+        ne=ne.T,
+        outcome=jnp.broadcast_to(outcome, idx.shape),
+        consensus=jax.vmap(lambda y: jnp.linalg.norm(_consensus_vector(base, y)))(y1),
+        actions=jax.vmap(lambda y: _final_actions(base, y))(y1),
+        code=jnp.full(idx.shape, sol.result._value, jnp.int32),
+        lambda2=lambda2,
+    )
+
+
+def _linear_maps(problem: Problem, loop: ClosedLoop):
+    """For one graph: `X` of shape (T, n, 1 + p) and `C`, `Xf` at $t_1$ such that, with
+    $a = (1, \\mathrm{vec}\\,w(0))$, $x(t_k) = X_k a$, the consensus vector at $t_1$ is
+    $C a$ and $x(t_1) = X_{T-1} a$. Exact (matrix exponential)."""
+    template = problem.template
+    A_aug = augmented_matrix(loop, template)
+    _, y_base, unravel = flat_vector_field(loop, template)
+    w_shape = template.exosystem.shape
+
+    def embed(wflat):
+        return ravel_pytree(_with_w(template, wflat.reshape(w_shape)))[0]
+
+    p = int(np.prod(w_shape))
+    zeros = jnp.zeros((p,), y_base.dtype)
+    B, base = affine_parts(embed, zeros)
+    d = base.shape[0]
+    M0 = jnp.zeros((d + 1, 1 + p), base.dtype)
+    M0 = M0.at[:d, 0].set(base).at[d, 0].set(1.0).at[:d, 1:].set(B)
+    ts = problem.ts
+    dt = ts[1] - ts[0] if ts.shape[0] > 1 else jnp.zeros((), ts.dtype)
+    Ms = propagate(A_aug, dt, ts.shape[0], M0)[:, :d]  # (T, d, 1 + p)
+
+    def actions(yflat):
+        return loop.game.padded_to_flat(unravel(yflat).actions)
+
+    def consensus(yflat):
+        return _consensus_vector(loop, unravel(yflat))
+
+    Cx = affine_parts(actions, y_base)[0]  # (n, d): linear maps of the state
+    Cc = affine_parts(consensus, y_base)[0]
+    X = jnp.einsum("nd,tdp->tnp", Cx, Ms)
+    C = Cc @ Ms[-1]
+    return X, C
+
+
+def _linear_fixed(problem: Problem, batch, maps):
+    idx, w = batch
+    X, C = maps
+    b = w.shape[0]
+    a = jnp.concatenate([jnp.ones((b, 1), w.dtype), w.reshape(b, -1)], axis=1)
+    x = jnp.einsum("bp,tnp->btn", a, X)
+    ne = jnp.linalg.norm(x - problem.x_star[None, None, :], axis=-1)
+    loop = loop_for(problem, idx[0])
+    game = problem.game
+    return dict(
+        ne=ne,
+        consensus=jnp.linalg.norm(a @ C.T, axis=-1),
+        actions=game.to_profile(x[:, -1]),
+        code=jnp.full((b,), SUCCESS, jnp.int32),
+        outcome=_linear_outcome(problem, x, a),
+        lambda2=jnp.broadcast_to(_lambda2(problem, loop), (b,)),
+    )
+
+
+def _linear_outcome(problem: Problem, x, a) -> Array:
+    """`simulate`'s verdicts at the save times: `"left_domain"` when a cost is not
+    finite at the actions, `"diverged"` when the actions pass the divergence bound."""
+    b = x.shape[0]
+    if problem.divergence_bound is None:
+        return jnp.zeros((b,), jnp.int32)
+    game = problem.game
+    scale = 1.0 + jnp.maximum(
+        jnp.max(jnp.abs(a[:, 1:]), axis=1, initial=0.0),
+        jnp.max(jnp.abs(problem.template.actions)),
+    )
+    bound = problem.divergence_bound * (scale + jnp.max(jnp.abs(problem.x_star)))
+    size = jnp.max(jnp.abs(x.reshape(b, -1)), axis=1)
+    diverged = ~(size <= bound)
+    outcome = jnp.where(diverged, OUTCOME_DIVERGED, OUTCOME_SUCCESSFUL)
+    if problem.check_domain:
+        costs = jax.vmap(jax.vmap(lambda xt: cost_values(game, game.to_profile(xt))))(x)
+        left = ~jnp.all(jnp.isfinite(costs.reshape(b, -1)), axis=1)
+        outcome = jnp.where(left, OUTCOME_LEFT_DOMAIN, outcome)
+    return outcome.astype(jnp.int32)
+
+
+def _linear_varying(problem: Problem, batch):
+    idx, w = batch
+
+    def one(i, wi):
+        loop = loop_for(problem, i)
+        X, C = _linear_maps(problem, loop)
+        a = jnp.concatenate([jnp.ones((1,), wi.dtype), wi.reshape(-1)])
+        x = X @ a
+        return dict(
+            ne=jnp.linalg.norm(x - problem.x_star[None, :], axis=-1),
+            consensus=jnp.linalg.norm(C @ a),
+            actions=problem.game.to_profile(x[-1]),
+            code=jnp.asarray(SUCCESS, jnp.int32),
+            outcome=_linear_outcome(problem, x[None], a[None])[0],
+            lambda2=_lambda2(problem, loop),
+        )
+
+    return jax.vmap(one)(idx, w)
+
+
+def _settling(ts, ne, tol):
+    below = ne < tol
+    bad_after = jnp.flip(jnp.cumsum(jnp.flip(~below, axis=-1), axis=-1), axis=-1)
+    ok_after = bad_after == 0
+    first = jnp.argmax(ok_after, axis=-1)
+    return jnp.where(ok_after[..., -1], ts[first], jnp.inf)
+
+
+def compute_chunk(problem: Problem, idx, w, valid, maps):
+    """One chunk of trajectories (padded to the chunk size; `valid` marks real ones)."""
+    method = problem.method
+    if method == "linear" and problem.graph_mode in ("none", "fixed"):
+        def sub(params, batch):
+            prob, mp = params
+            return _linear_fixed(prob, batch, mp)
+        params = (problem, maps)
+    else:
+        fn = {"linear": _linear_varying, "vmap": _vmap_batch, "batched": _batched_state}[method]
+
+        def sub(params, batch):
+            return fn(params, batch)
+
+        params = problem
+    dyn, static = eqx.partition(params, eqx.is_array)
+
+    def sharded(dyn, batch):
+        return sub(eqx.combine(dyn, static), batch)
+
+    out = shard_over_batch(sharded, problem.num_devices)(dyn, (idx, w))
+    ne = out["ne"]
+    ts, tol = problem.ts, problem.tol
+    final = ne[:, -1]
+    per = dict(
+        final_ne_error=final,
+        settling_time=_settling(ts, ne, tol),
+        peak_ne_error=jnp.max(ne, axis=1),
+        final_consensus_error=out["consensus"],
+        final_actions=out["actions"],
+        result=out["code"],
+        outcome=out["outcome"],
+        lambda2=out["lambda2"],
+    )
+    per["ne_error"] = ne
+    v = valid[:, None]
+    safe = jnp.where(jnp.isfinite(ne) & (ne > 0), ne, 1.0)
+    use_log = v & jnp.isfinite(ne)
+    final_key = jnp.where(valid, jnp.where(jnp.isnan(final), jnp.inf, final), -jnp.inf)
+    worst = jnp.argmax(final_key)
+    per_chunk = dict(
+        env_min=jnp.min(jnp.where(v, jnp.where(jnp.isnan(ne), jnp.inf, ne), jnp.inf), axis=0),
+        env_max=jnp.max(jnp.where(v, jnp.where(jnp.isnan(ne), jnp.inf, ne), -jnp.inf), axis=0),
+        env_logsum=jnp.sum(jnp.where(use_log, jnp.log(jnp.maximum(safe, 1e-300)), 0.0), axis=0),
+        env_count=jnp.sum(use_log, axis=0),
+        worst_key=final_key[worst],
+        worst_curve=ne[worst],
+    )
+    return per, per_chunk
+
+
+@eqx.filter_jit
+def run_chunk(problem: Problem, idx, w, valid, maps):
+    return compute_chunk(problem, idx, w, valid, maps)
+
+
+@eqx.filter_jit
+def fixed_graph_linear_maps(problem: Problem):
+    return _linear_maps(problem, loop_for(problem, jnp.zeros((), jnp.int32)))
+
+
+@eqx.filter_jit
+def _costs_finite_at_probes(game: Game, x_star, scale, key):
+    probes = x_star[None] + scale * jax.random.normal(key, (16,) + x_star.shape, x_star.dtype)
+    return jnp.all(jnp.isfinite(jax.vmap(lambda x: cost_values(game, x))(probes)))
+
+
+def has_domain(game: Game, x_star, template) -> bool:
+    """Whether the costs are NaN/inf somewhere near the trajectories: 16 random
+    profiles around $x^*$ at three times the initial state's scale. A quadratic cost
+    without a marked domain is finite everywhere, and the linear path then skips the
+    (costly: every cost at every save time) domain check."""
+    scale = 3.0 * float(jax.device_get(_y_scale_jit(template)))
+    finite = _costs_finite_at_probes(game, x_star, scale, jax.random.PRNGKey(4321))
+    return not bool(finite)
+
+
+@eqx.filter_jit
+def _y_scale_jit(template):
+    return _y_scale(template)
+
+def resolve_method(method, loop, template, solver, state_size, max_linear_size):
+    implicit = isinstance(solver, diffrax.AbstractImplicitSolver)
+    if method == "linear":
+        if not is_affine(loop, template, key=jax.random.PRNGKey(1234)):
+            raise ValueError(
+                "`method='linear'` needs an affine closed loop (a quadratic game), but "
+                "its Jacobian differs between two random states; use `method='auto'`."
+            )
+        return "linear"
+    if method == "batched" and implicit:
+        raise ValueError(
+            "`method='batched'` with an implicit solver would build one Jacobian for "
+            "the whole batch; use `method='vmap'` (or an explicit solver)."
+        )
+    if method != "auto":
+        return method
+    if state_size <= max_linear_size and is_affine(loop, template, key=jax.random.PRNGKey(1234)):
+        return "linear"
+    return "vmap" if implicit else "batched"
