@@ -1,61 +1,83 @@
-"""nejax: Nash-equilibrium seeking for networked multi-integrator agents with disturbance rejection."""
+"""nejax: Nash-equilibrium seeking for networked multi-integrator agents with
+disturbance rejection (Romano & Pavel), in JAX.
 
+Every public name is listed in `_EXPORTS` with the private module that defines it and
+is imported from there on first use, so that `import nejax` (and the `nejax` command,
+which checks its arguments before anything heavy is loaded) does not pay for JAX,
+diffrax and matplotlib until they are needed. `dir(nejax)` and `nejax.__all__` list
+them all.
+"""
+
+import importlib
 import importlib.metadata
+from typing import Any
 
-from . import disturbance as disturbance, scenarios as scenarios
-from ._agent import Agents as Agents, default_coefficients as default_coefficients
-from ._certify import (
-    AgentCheck as AgentCheck,
-    Certificate as Certificate,
-    certify as certify,
-    loop_jacobian as loop_jacobian,
-)
-from ._closed_loop import ClosedLoop as ClosedLoop, LoopState as LoopState
-from ._game import (
-    cost_values as cost_values,
-    extended_pseudo_gradient as extended_pseudo_gradient,
-    Game as Game,
-    nash_equilibrium as nash_equilibrium,
-    NashEquilibriumError as NashEquilibriumError,
-    own_gradients as own_gradients,
-    pseudo_gradient as pseudo_gradient,
-)
-from ._graph import (
-    algebraic_connectivity as algebraic_connectivity,
-    apply_laplacian as apply_laplacian,
-    Graph as Graph,
-    is_connected as is_connected,
-    laplacian as laplacian,
-)
-from ._checkpoint import CheckpointError as CheckpointError
-from ._montecarlo import montecarlo as montecarlo
-from ._montecarlo_result import (
-    MonteCarloResult as MonteCarloResult,
-    MonteCarloSummary as MonteCarloSummary,
-)
-from ._plot import (
-    plot_graph as plot_graph,
-    plot_osnr as plot_osnr,
-    plot_sensor as plot_sensor,
-)
-from ._sets import Ball as Ball, Box as Box, RandomGraphs as RandomGraphs
-from ._simulate import simulate as simulate
-from ._solution import Solution as Solution, status_name as status_name
-from ._tune import (
-    agents_from_gains as agents_from_gains,
-    gain_parameters as gain_parameters,
-    GainParameters as GainParameters,
-    integral_squared_error as integral_squared_error,
-    integral_time_absolute_error as integral_time_absolute_error,
-    observer_poles as observer_poles,
-    terminal_error as terminal_error,
-    tune as tune,
-    TuneResult as TuneResult,
-    tuning_loss_and_grad as tuning_loss_and_grad,
-)
 
+_EXPORTS = {
+    "_agent": ("Agents", "default_coefficients"),
+    "_cache": ("enable_compilation_cache",),
+    "_certify": ("AgentCheck", "Certificate", "certify", "loop_jacobian"),
+    "_checkpoint": ("CheckpointError",),
+    "_closed_loop": ("ClosedLoop", "LoopState"),
+    "_exact": ("exact_loss", "QuadraticLoss"),
+    "_game": (
+        "cost_values",
+        "extended_pseudo_gradient",
+        "Game",
+        "nash_equilibrium",
+        "NashEquilibriumError",
+        "own_gradients",
+        "pseudo_gradient",
+    ),
+    "_graph": (
+        "algebraic_connectivity",
+        "apply_laplacian",
+        "Graph",
+        "is_connected",
+        "laplacian",
+    ),
+    "_lyapunov": ("solve_lyapunov",),
+    "_montecarlo": ("montecarlo",),
+    "_montecarlo_result": ("MonteCarloResult", "MonteCarloSummary"),
+    "_plot": ("plot_graph", "plot_osnr", "plot_sensor"),
+    "_sets": ("Ball", "Box", "RandomGraphs"),
+    "_simulate": ("simulate",),
+    "_solution": ("Solution", "status_name"),
+    "_tune": (
+        "agents_from_gains",
+        "gain_parameters",
+        "GainParameters",
+        "integral_squared_error",
+        "integral_time_absolute_error",
+        "observer_poles",
+        "terminal_error",
+        "tune",
+        "TuneResult",
+        "tuning_loss_and_grad",
+    ),
+    "_worst_case": ("worst_case", "WorstCase"),
+}
+_SUBPACKAGES = ("disturbance", "scenarios")
+_WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
+
+__all__ = sorted(_WHERE, key=str.lower) + list(_SUBPACKAGES) + ["__version__"]
 
 try:
     __version__ = importlib.metadata.version("nejax")
 except importlib.metadata.PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0+unknown"
+
+
+def __getattr__(name: str) -> Any:
+    if name in _SUBPACKAGES:
+        value = importlib.import_module(f".{name}", __name__)
+    elif name in _WHERE:
+        value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    else:
+        raise AttributeError(f"module 'nejax' has no attribute {name!r}")
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

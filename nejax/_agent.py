@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _validate as check
 from ._custom_types import Array, Float
 from ._disturbance import Exosystem, observer_gain
 
@@ -137,10 +138,7 @@ class Agents(eqx.Module):
         orders, coeffs, exos, gains = [], [], [], []
         for i in range(n_a):
             where = f"agent {i}" if n_a > 1 else "Agents"
-            r = pick("order", order, i)
-            if isinstance(r, bool) or not float(r).is_integer() or int(r) < 1:
-                raise ValueError(f"{where}: `order` must be an integer >= 1, got {r}.")
-            r = int(r)
+            r = check.integer(f"{where}: `order`", pick("order", order, i), minimum=1)
             bi = pick("b", b, i)
             ci = pick("coefficients", coefficients, i)
             if bi is not None and ci is not None:
@@ -151,10 +149,10 @@ class Agents(eqx.Module):
                         f"{where}: `b` is the prediction gain of order-2 agents, but the "
                         f"order is {r}; use `coefficients=[c_1, ..., c_{r - 1}]`."
                     )
-                ci = jnp.reshape(jnp.asarray(bi, float), (1,))
+                ci = [bi]
             if ci is None:
-                ci = jnp.asarray(default_coefficients(r))
-            ci = jnp.asarray(ci, float).reshape(-1)
+                ci = default_coefficients(r)
+            ci = _float_array(f"{where}: `coefficients`", ci).reshape(-1)
             if not _is_traced(ci):
                 check_prediction_coefficients(r, np.asarray(ci), where)
             elif ci.shape != (r - 1,):
@@ -163,7 +161,7 @@ class Agents(eqx.Module):
                 )
             exo = pick("disturbance", disturbance, i)
             if exo is not None and not isinstance(exo, Exosystem):
-                raise ValueError(
+                raise TypeError(
                     f"{where}: `disturbance` must be an `nejax.disturbance.Exosystem` "
                     f"or None, got {type(exo).__name__}."
                 )
@@ -174,11 +172,11 @@ class Agents(eqx.Module):
                     raise ValueError(
                         f"{where}: `K` / `observer_poles` need a `disturbance` exosystem."
                     )
-                Ki = jnp.zeros((0, 0))
+                Ki = np.zeros((0, 0))
             elif Ki is not None:
                 if poles is not None:
                     raise ValueError(f"{where}: pass `K` or `observer_poles`, not both.")
-                Ki = jnp.asarray(Ki, float)
+                Ki = _float_array(f"{where}: `K`", Ki)
                 want = (exo.state_size, exo.output_size)
                 if Ki.shape != want:
                     raise ValueError(
@@ -189,7 +187,7 @@ class Agents(eqx.Module):
                     _check_observer(exo, Ki, where)
             elif not internal_model and poles is None:
                 # Gradient play has no observer, so there is no gain to design.
-                Ki = jnp.zeros((exo.state_size, exo.output_size))
+                Ki = np.zeros((exo.state_size, exo.output_size))
             else:
                 if poles is None:
                     poles = -np.ones(exo.state_size)
@@ -206,28 +204,29 @@ class Agents(eqx.Module):
         q = max([e.state_size if e is not None else 0 for e in exos])
         m = max([e.output_size if e is not None else 0 for e in exos])
         dtype = jnp.result_type(float)
+        # Padding and stacking in numpy when nothing is traced: each eager `jnp` op
+        # would compile a kernel of its own.
+        xp = jnp if _is_traced((coeffs, gains, exos)) else np
+
+        def array(x):
+            return check.to_device(x, dtype)
+
+        def stack(blocks, rows, cols):
+            return array(xp.stack([_pad2(xp, b, rows, cols) for b in blocks]))
+
         self.orders = tuple(orders)
-        self.internal_model = bool(internal_model)
+        self.internal_model = check.boolean("internal_model", internal_model)
         self.disturbance_dims = tuple(
             e.output_size if e is not None else 0 for e in exos
         )
         self.exosystem_sizes = tuple(e.state_size if e is not None else 0 for e in exos)
-        self.coefficients = jnp.stack(
-            [jnp.pad(c, (0, r_max - 1 - c.shape[0])) for c in coeffs]
-        ).astype(dtype)
-        self.S = jnp.stack(
-            [
-                _pad2(e.S if e is not None else jnp.zeros((0, 0)), q, q)
-                for e in exos
-            ]
-        ).astype(dtype)
-        self.D = jnp.stack(
-            [
-                _pad2(e.D if e is not None else jnp.zeros((0, 0)), m, q)
-                for e in exos
-            ]
-        ).astype(dtype)
-        self.K = jnp.stack([_pad2(k, q, m) for k in gains]).astype(dtype)
+        self.coefficients = array(
+            xp.stack([xp.pad(c, (0, r_max - 1 - c.shape[0])) for c in coeffs])
+        )
+        empty = np.zeros((0, 0))
+        self.S = stack([e.S if e is not None else empty for e in exos], q, q)
+        self.D = stack([e.D if e is not None else empty for e in exos], m, q)
+        self.K = stack(gains, q, m)
 
     @property
     def num_agents(self) -> int:
@@ -259,8 +258,12 @@ class Agents(eqx.Module):
                 f"{num_agents}; give one value per agent or one shared value."
             )
 
+        traced = _is_traced(self)
+
         def tile(x):
-            return jnp.broadcast_to(x, (num_agents,) + x.shape[1:])
+            if traced:
+                return jnp.broadcast_to(x, (num_agents,) + x.shape[1:])
+            return check.to_device(np.broadcast_to(np.asarray(x), (num_agents,) + x.shape[1:]))
 
         new = jax.tree_util.tree_map(tile, self)
         # `new` is a fresh copy, so setting its static fields cannot leak into `self`.
@@ -269,8 +272,15 @@ class Agents(eqx.Module):
         return new
 
 
-def _pad2(x: Array, rows: int, cols: int) -> Array:
-    return jnp.pad(x, ((0, rows - x.shape[0]), (0, cols - x.shape[1])))
+def _pad2(xp, x: Array, rows: int, cols: int) -> Array:
+    return xp.pad(x, ((0, rows - x.shape[0]), (0, cols - x.shape[1])))
+
+
+def _float_array(name: str, value: Any) -> Array:
+    """`value` as a float array (numpy when concrete), refusing NaN and inf."""
+    if _is_traced(value):
+        return jnp.asarray(value, jnp.result_type(float))
+    return check.finite_array(name, value)
 
 
 def _check_observer(exo: Exosystem, K: Array, where: str) -> None:

@@ -12,7 +12,7 @@ Two kinds of evidence about one closed loop:
 """
 
 from collections.abc import Callable
-from typing import Any, NamedTuple, Optional, Union
+from typing import Any, Optional, Union
 
 import equinox as eqx
 import jax
@@ -20,9 +20,14 @@ from jax.flatten_util import ravel_pytree
 import jax.numpy as jnp
 import numpy as np
 
+from . import _validate as check
 from ._agent import Agents
 from ._closed_loop import ClosedLoop, LoopState
 from ._custom_types import Array, ArrayLike
+from ._error_coordinates import (
+    change_of_coordinates as _change_of_coordinates,
+    coordinates as _coordinates,
+)
 from ._game import equilibrium_or_given, Game, pseudo_gradient
 from ._graph import Graph
 
@@ -334,9 +339,7 @@ def _region_box(game: Game, x_star: Array, region) -> tuple[np.ndarray, np.ndarr
         radius = 0.1 * max(1.0, float(np.max(np.abs(x))))
         return x - radius, x + radius
     if np.ndim(region) == 0 and not isinstance(region, (tuple, list)):
-        radius = float(region)
-        if not radius > 0:
-            raise ValueError(f"`region` as a radius must be positive, got {region}.")
+        radius = check.positive("region", region)
         return x - radius, x + radius
     if not isinstance(region, (tuple, list)) or len(region) != 2:
         raise ValueError(
@@ -421,94 +424,8 @@ def _marginally_stable(S: np.ndarray) -> bool:
 
 
 # --- the closed loop in coordinates (x, v, other estimates, rho | w) ---------------
-
-
-class _Coordinates(NamedTuple):
-    """Index sets (`np.nonzero` tuples) of the live coordinates of a `LoopState`."""
-
-    actions: tuple[np.ndarray, ...]
-    derivatives: tuple[np.ndarray, ...]
-    estimates: Optional[tuple[np.ndarray, ...]]
-    observer: Optional[tuple[np.ndarray, ...]]
-    exosystem: tuple[np.ndarray, ...]
-
-    def sizes(self) -> dict:
-        def n(idx):
-            return 0 if idx is None else len(idx[0])
-
-        return dict(
-            actions=n(self.actions),
-            derivatives=n(self.derivatives),
-            estimates=n(self.estimates),
-            observer=n(self.observer),
-            exosystem=n(self.exosystem),
-        )
-
-
-def _coordinates(loop: ClosedLoop) -> _Coordinates:
-    game, agents = loop.game, loop.agents
-    m = game.max_action_size
-    r, q = agents.max_order, agents.exosystem_size
-    sizes = np.asarray(game.action_sizes)
-    orders = np.asarray(agents.orders)
-    qs = np.asarray(agents.exosystem_sizes)
-    act = np.arange(m)[None, :] < sizes[:, None]
-    der = (np.arange(r - 1)[None, :, None] < (orders[:, None, None] - 1)) & act[
-        :, None, :
-    ]
-    exo = np.arange(q)[None, :] < qs[:, None]
-    est = None
-    if loop.partial_information:
-        est = np.nonzero(~loop.own_block_mask())
-    obs = np.nonzero(exo) if agents.internal_model else None
-    return _Coordinates(np.nonzero(act), np.nonzero(der), est, obs, np.nonzero(exo))
-
-
-def _change_of_coordinates(loop: ClosedLoop, template: LoopState):
-    """`(P, T)`: the linear maps between the raw flattened `LoopState` $y$ and the live
-    coordinates $z = (x, v, \\boldsymbol{x}_{-i}, \\rho, w)$: $z = P y$ and, on states
-    whose other entries are zero, $y = T z$ ($P T = I$). With $\\rho = w - K v^{r-1} -
-    \\xi$, $T$ sets $\\xi = w - K v^{r-1} - \\rho$. The Jacobian in $z$ is
-    $P A_{\\mathrm{raw}} T$."""
-    co = _coordinates(loop)
-    flat, unravel = ravel_pytree(template)
-    index = jax.tree_util.tree_map(
-        lambda a: np.asarray(a).round().astype(int),
-        unravel(jnp.arange(flat.shape[0], dtype=flat.dtype)),
-    )
-    size, sizes = flat.shape[0], co.sizes()
-    rows = [index.actions[co.actions], index.derivatives[co.derivatives]]
-    if co.estimates is not None:
-        rows.append(index.estimates[co.estimates])
-    num_plain = sum(len(r) for r in rows)
-    live_w = index.exosystem[co.exosystem]
-    num_z = num_plain + sizes["observer"] + len(live_w)
-    P = np.zeros((num_z, size))
-    T = np.zeros((size, num_z))
-    plain = np.concatenate(rows) if rows else np.zeros(0, int)
-    P[np.arange(num_plain), plain] = 1.0
-    T[plain, np.arange(num_plain)] = 1.0
-    w_cols = num_plain + sizes["observer"] + np.arange(len(live_w))
-    P[w_cols, live_w] = 1.0
-    T[live_w, w_cols] = 1.0
-    if co.observer is not None:
-        K = np.asarray(loop.agents.K)
-        column = {int(j): c for c, j in enumerate(plain)}
-        w_col = {int(j): c for c, j in zip(w_cols, live_w)}
-        for k, (i, a) in enumerate(zip(*co.observer)):
-            row = num_plain + k
-            xi, w = index.observer[i, a], index.exosystem[i, a]
-            r = loop.agents.orders[i]
-            top = index.actions[i] if r == 1 else index.derivatives[i, r - 2]
-            P[row, w] += 1.0
-            P[row, xi] -= 1.0
-            T[xi, row] = -1.0
-            T[xi, w_col[int(w)]] += 1.0
-            for b, j in enumerate(top):
-                if K[i, a, b] != 0.0:
-                    P[row, j] -= K[i, a, b]
-                    T[xi, column[int(j)]] -= K[i, a, b]
-    return P, T
+# `_coordinates` and `_change_of_coordinates` live in `_error_coordinates.py`, shared
+# with the exact losses of `_exact.py`.
 
 
 @eqx.filter_jit
@@ -612,14 +529,12 @@ def certify(
     **Returns:** a `Certificate`.
     """
     loop = ClosedLoop(game, agents, graph)
-    if int(num_samples) < 1:
-        raise ValueError(f"`num_samples` must be at least 1, got {num_samples}.")
+    num_samples = check.integer("num_samples", num_samples, minimum=1)
+    key = jax.random.key(0) if key is None else key
+    check.prng_key("key", key)
     dtype = jnp.result_type(float)
     x_star = equilibrium_or_given(game, x_star, dtype)
-    if not bool(jnp.all(jnp.isfinite(x_star))):
-        raise ValueError("`x_star` holds NaN or inf.")
     lower, upper = _region_box(game, x_star, region)
-    key = jax.random.key(0) if key is None else key
 
     flat_x = np.asarray(game.to_flat(x_star))
     for _ in range(8 if region is None else 1):

@@ -1,19 +1,258 @@
-"""The `nejax` command: `nejax reproduce`, `nejax montecarlo`, `nejax tune`, `nejax quickstart`."""
+"""The `nejax` command: `reproduce`, `montecarlo`, `tune`, `quickstart` and `info`.
+
+Arguments are parsed and checked here before JAX is imported, so a mistake is
+reported at once (`nejax <command>: error: ...`, exit status 2) instead of after a
+compilation. Abbreviated options are refused (`--ou` is not `--out`).
+"""
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+import math
+import os
 import sys
 from typing import Optional
 
+from ._scenario_names import NAMES
 
-def _enable_x64() -> None:
+
+EXAMPLES = {
+    "nejax": """examples:
+  nejax reproduce                      the paper's Section VI into results/
+  nejax montecarlo osnr_full -n 500    500 disturbances w(0) around the scenario's
+  nejax tune sensor_force_partial      tune observer and prediction gains
+  nejax info                           versions, devices and the compilation cache""",
+    "reproduce": """examples:
+  nejax reproduce
+  nejax reproduce --out /tmp/paper --only sensor_velocity_full osnr_full""",
+    "montecarlo": """examples:
+  nejax montecarlo sensor_velocity_partial -n 1000 --out mc/
+  nejax montecarlo osnr_full -n 200 --spread 0.5 --checkpoint ckpt/ --quiet""",
+    "tune": """examples:
+  nejax tune sensor_force_partial --steps 50
+  nejax tune osnr_full --steps 20 --lr 0.05 --batch-size 16""",
+    "quickstart": """example:
+  nejax quickstart --t1 30""",
+    "info": """example:
+  nejax info""",
+}
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown in the help, and examples kept as written."""
+
+
+# Argument types: each raises `argparse.ArgumentTypeError`, which argparse reports as
+# `nejax <command>: error: argument --x: ...` with exit status 2.
+
+
+def _number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = _number(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    value = _number(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def integer(minimum: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not an integer"
+            ) from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text}")
+        return value
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _folder_problem(path: str) -> Optional[str]:
+    """Why `path` cannot be used as an output folder, or `None` (it is created)."""
+    from pathlib import Path
+
+    target = Path(path)
+    for parent in [target, *target.parents]:
+        if parent.exists() and not parent.is_dir():
+            return f"{path!r} cannot be a folder: {str(parent)!r} is a file"
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        return f"cannot create folder {path!r}: {error.strerror or error}"
+    if not os.access(target, os.W_OK | os.X_OK):
+        return f"folder {path!r} is not writable"
+    return None
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not use the persistent compilation cache (also: NEJAX_NO_CACHE=1)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the `nejax` command."""
+    parser = argparse.ArgumentParser(
+        prog="nejax",
+        description="Nash-equilibrium seeking with disturbance rejection (Romano & "
+        "Pavel): reproduce the paper, run Monte-Carlo batches, tune gains.",
+        epilog=EXAMPLES["nejax"],
+        formatter_class=_Formatter,
+        allow_abbrev=False,
+    )
+    parser.add_argument(
+        "--version", action="store_true", help="print the versions and the cache folder"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.commands = {}
+
+    def command(name: str, help: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(
+            name,
+            help=help,
+            description=help[0].upper() + help[1:] + ".",
+            epilog=EXAMPLES[name],
+            formatter_class=_Formatter,
+            allow_abbrev=False,
+        )
+        _common(p)
+        parser.commands[name] = p
+        return p
+
+    scenarios = ", ".join(NAMES)
+
+    p = command("reproduce", "reproduce the experiments of the paper's Section VI")
+    p.add_argument("--out", default="results", help="output folder (figures, summary.json, REPORT.md)")
+    p.add_argument(
+        "--only",
+        nargs="+",
+        choices=NAMES,
+        default=None,
+        metavar="NAME",
+        help=f"run only these scenarios (default: all of {scenarios})",
+    )
+
+    p = command("montecarlo", "run a Monte-Carlo batch over disturbances w(0) (and graphs)")
+    p.add_argument("scenario", choices=NAMES, metavar="SCENARIO", help=f"one of {scenarios}")
+    p.add_argument("-n", type=integer(1), default=1000, help="number of trajectories")
+    p.add_argument("--out", default="results/montecarlo", help="output folder")
+    p.add_argument("--seed", type=integer(0), default=0, help="PRNG seed of the w(0) samples")
+    p.add_argument(
+        "--spread",
+        type=nonnegative_float,
+        default=0.2,
+        help="W is the box w0 +- (spread |w0| + 0.1 spread max|w0|) around the "
+        "scenario's w0",
+    )
+    p.add_argument(
+        "--t1", type=positive_float, default=None, help="horizon (default: the scenario's)"
+    )
+    p.add_argument(
+        "--num-saves",
+        type=integer(2),
+        default=None,
+        help="save times in [0, t1] (default: the scenario's, at most 401)",
+    )
+    p.add_argument("--tol", type=positive_float, default=1e-3, help="NE-error settling tolerance")
+    p.add_argument(
+        "--method",
+        default="auto",
+        choices=("auto", "linear", "vmap", "batched"),
+        help="integration strategy (see nejax.montecarlo)",
+    )
+    p.add_argument(
+        "--chunk-size",
+        type=integer(1),
+        default=None,
+        help="trajectories per compiled call (default: automatic)",
+    )
+    p.add_argument("--checkpoint", default=None, help="folder to save chunks in and resume from")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = command("tune", "tune observer and prediction gains by gradient descent")
+    p.add_argument("scenario", choices=NAMES, metavar="SCENARIO", help=f"one of {scenarios}")
+    p.add_argument("--steps", type=integer(0), default=100, help="optimiser steps")
+    p.add_argument("--out", default="results/tune", help="output folder (tune.json, tune.png)")
+    p.add_argument("--seed", type=integer(0), default=0, help="PRNG seed")
+    p.add_argument("--lr", type=positive_float, default=0.1, help="Adam learning rate")
+    p.add_argument("--batch-size", type=integer(1), default=8, help="w(0) per step")
+    p.add_argument("--validation-size", type=integer(1), default=32, help="held-out w(0)")
+    p.add_argument(
+        "--t1",
+        type=positive_float,
+        default=None,
+        help="tuning horizon (default: per scenario, see nejax._tune_cli)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = command("quickstart", "run README's quickstart and print the final NE error")
+    p.add_argument("--t1", type=positive_float, default=60.0, help="horizon")
+
+    command("info", "print versions, devices and the compilation cache")
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the `nejax` command; returns the exit status."""
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        # Reported by the command's own parser: `nejax montecarlo: error: ...`.
+        where = parser.commands.get(args.command, parser)
+        where.error(f"unrecognized arguments: {' '.join(extra)}")
+    if args.version:
+        return _version()
+    if args.command is None:
+        parser.print_help()
+        return 2
+    sub = parser.commands[args.command]
+    for name in ("out", "checkpoint"):
+        path = getattr(args, name, None)
+        if path is not None:
+            problem = _folder_problem(path)
+            if problem:
+                sub.error(f"argument --{name}: {problem}")
+    _setup_jax(args)
+    try:
+        return int(_COMMANDS[args.command](args) or 0)
+    except (ValueError, TypeError) as error:
+        if os.environ.get("NEJAX_DEBUG"):
+            raise
+        # A mistake in the input that only the library could see.
+        sub.exit(2, f"nejax {args.command}: error: {error}\n")
+
+
+def _setup_jax(args: argparse.Namespace) -> None:
     import jax
 
+    from ._cache import cache_disabled_by_environment, enable_compilation_cache
+
     jax.config.update("jax_enable_x64", True)
+    if not (getattr(args, "no_cache", False) or cache_disabled_by_environment()):
+        enable_compilation_cache()
 
 
-def quickstart(args: argparse.Namespace) -> int:
-    """Run README's quickstart and print the final NE error."""
+def _quickstart(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
 
     import nejax as nx
@@ -58,63 +297,54 @@ def _tune(args: argparse.Namespace) -> int:
     return run_tune(args)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="nejax",
-        description="Nash-equilibrium seeking with disturbance rejection (Romano & Pavel).",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
+def _version() -> int:
+    import importlib.metadata
 
-    p = sub.add_parser("quickstart", help="run README's quickstart")
-    p.add_argument("--t1", type=float, default=60.0)
-    p.set_defaults(func=quickstart)
+    from ._cache import cache_disabled_by_environment, default_cache_dir
 
-    p = sub.add_parser("reproduce", help="reproduce the paper's Section VI experiments")
-    p.add_argument("--out", default="results", help="output folder (default results/)")
-    p.add_argument(
-        "--only", nargs="+", default=None, metavar="NAME", help="run only these scenarios"
-    )
-    p.set_defaults(func=_reproduce)
+    def version(package):
+        try:
+            return importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            return "not installed"
 
-    p = sub.add_parser("montecarlo", help="Monte-Carlo batch over w(0) (and graphs)")
-    p.add_argument("scenario")
-    p.add_argument("-n", type=int, default=1000, help="number of trajectories")
-    p.add_argument("--out", default="results/montecarlo")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--spread",
-        type=float,
-        default=0.2,
-        help="W is the box w0 +- spread (|w0| + 0.1 max|w0|) around the scenario's w0",
-    )
-    p.add_argument("--t1", type=float, default=None, help="horizon (default: scenario's)")
-    p.add_argument("--num-saves", type=int, default=None)
-    p.add_argument("--tol", type=float, default=1e-3, help="NE-error settling tolerance")
-    p.add_argument(
-        "--method", default="auto", choices=("auto", "linear", "vmap", "batched")
-    )
-    p.add_argument("--chunk-size", type=int, default=None)
-    p.add_argument("--checkpoint", default=None, help="folder to resume from")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_montecarlo)
-
-    p = sub.add_parser("tune", help="tune observer and prediction gains by gradient descent")
-    p.add_argument("scenario")
-    p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--out", default="results/tune")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--lr", type=float, default=0.1, help="Adam learning rate")
-    p.add_argument("--batch-size", type=int, default=8, help="w(0) per step")
-    p.add_argument("--validation-size", type=int, default=32, help="held-out w(0)")
-    p.add_argument("--t1", type=float, default=None, help="tuning horizon")
-    p.set_defaults(func=_tune)
-    return parser
+    cache = "off (NEJAX_NO_CACHE)" if cache_disabled_by_environment() else default_cache_dir()
+    print(f"nejax {version('nejax')} (jax {version('jax')}); compilation cache: {cache}")
+    return 0
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
-    _enable_x64()
-    return int(args.func(args) or 0)
+def _info(args: argparse.Namespace) -> int:
+    import importlib.metadata
+
+    import jax
+
+    from ._cache import cache_size, compilation_cache_dir
+
+    for package in ("nejax", "jax", "jaxlib", "equinox", "diffrax", "optax", "optimistix"):
+        try:
+            version = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            version = "not installed"
+        print(f"{package:<11} {version}")
+    print(f"python      {sys.version.split()[0]}")
+    print(f"devices     {', '.join(str(d) for d in jax.devices())}")
+    print(f"x64         {jax.config.jax_enable_x64}")
+    folder = compilation_cache_dir()
+    if folder is None:
+        print("cache       off (--no-cache or NEJAX_NO_CACHE)")
+    else:
+        files, size = cache_size(folder)
+        print(f"cache       {folder} ({files} files, {size / 2**20:.1f} MiB)")
+    return 0
+
+
+_COMMANDS = {
+    "reproduce": _reproduce,
+    "montecarlo": _montecarlo,
+    "tune": _tune,
+    "quickstart": _quickstart,
+    "info": _info,
+}
 
 
 if __name__ == "__main__":

@@ -9,8 +9,9 @@ import numpy as np
 
 from ._agent import Agents
 from ._custom_types import Array, ArrayLike, Float
-from ._game import Game, own_gradients
+from ._game import as_profile, Game, own_gradients
 from ._graph import apply_laplacian, Graph, is_connected
+from ._validate import to_device
 
 
 class LoopState(eqx.Module):
@@ -61,9 +62,9 @@ class ClosedLoop(eqx.Module):
 
     def __init__(self, game: Game, agents: Agents, graph: Optional[Graph] = None):
         if not isinstance(game, Game):
-            raise ValueError(f"`game` must be a `nejax.Game`, got {type(game).__name__}.")
+            raise TypeError(f"`game` must be a `nejax.Game`, got {type(game).__name__}.")
         if not isinstance(agents, Agents):
-            raise ValueError(
+            raise TypeError(
                 f"`agents` must be a `nejax.Agents`, got {type(agents).__name__}."
             )
         agents = agents.broadcast(game.num_agents)
@@ -75,17 +76,17 @@ class ClosedLoop(eqx.Module):
                     f"{n_i}; give it an exosystem with `D` of shape ({n_i}, q)."
                 )
         pad = m - agents.D.shape[1]
-        agents = eqx.tree_at(
-            lambda a: (a.D, a.K),
-            agents,
-            (
-                jnp.pad(agents.D, ((0, 0), (0, pad), (0, 0))),
-                jnp.pad(agents.K, ((0, 0), (0, 0), (0, pad))),
-            ),
-        )
+        if pad:
+            xp = jnp if _is_traced((agents.D, agents.K)) else np
+            padded = (
+                xp.pad(agents.D, ((0, 0), (0, pad), (0, 0))),
+                xp.pad(agents.K, ((0, 0), (0, 0), (0, pad))),
+            )
+            padded = tuple(to_device(a) for a in padded)
+            agents = eqx.tree_at(lambda a: (a.D, a.K), agents, padded)
         if graph is not None:
             if not isinstance(graph, Graph):
-                raise ValueError(
+                raise TypeError(
                     f"`graph` must be a `nejax.Graph` or None, got {type(graph).__name__}."
                 )
             if graph.num_nodes != game.num_agents:
@@ -93,8 +94,14 @@ class ClosedLoop(eqx.Module):
                     f"`graph` has {graph.num_nodes} nodes but the game has "
                     f"{game.num_agents} agents; use a graph with one node per agent."
                 )
+            if graph.adjacency.ndim != 2:
+                raise ValueError(
+                    f"`graph` is a batch of {graph.adjacency.shape[0]} graphs "
+                    "(`Graph.stack`); pass one graph, `jax.vmap` over the batch, or use "
+                    "`nejax.montecarlo(..., graphs=batch)`."
+                )
             concrete = not isinstance(graph.adjacency, jax.core.Tracer)
-            if concrete and graph.adjacency.ndim == 2 and not is_connected(graph):
+            if concrete and not is_connected(graph):
                 raise ValueError(
                     "`graph` is disconnected: partial information needs a connected "
                     "communication graph (lambda_2 > 0); add edges or use full "
@@ -265,54 +272,47 @@ class ClosedLoop(eqx.Module):
         n_agents, m, n = game.num_agents, game.max_action_size, game.num_actions
         r, q = agents.max_order, agents.exosystem_size
         shape = game.profile_shape
+        if estimates0 is not None and self.graph is None:
+            raise ValueError(
+                "`estimates0` is for partial information; pass a `graph` or drop it."
+            )
+        if w0 is not None and isinstance(w0, (list, tuple)):
+            w0 = _per_agent_exosystem_states(w0, agents.exosystem_sizes, q)
+        if x0 is not None and not _is_traced(x0):
+            x0 = as_profile(game, "x0", x0)
+        # Every input is read and checked before any array is built.
+        given = {
+            "x0": (x0, shape),
+            "v0": (v0, (r - 1,) + shape),
+            "xi0": (xi0, (n_agents, q)),
+            "w0": (w0, (n_agents, q)),
+            "estimates0": (estimates0, (n_agents,) + shape),
+        }
+        values = {name: _read(name, value, want) for name, (value, want) in given.items()}
+        # Built in numpy when nothing is traced: each eager `jnp` op is a compile.
+        traced = _is_traced(tuple(values.values()))
+        xp = jnp if traced else np
 
-        def read(name, value, want, default):
-            if value is None:
-                return jnp.zeros(default, dtype)
-            value = jnp.asarray(value, dtype)
-            if value.shape != want:
-                raise ValueError(
-                    f"`{name}` must have shape {want}, got {value.shape}."
-                )
-            _check_finite(name, value)
-            return value
+        def value(name):
+            v = values[name]
+            return xp.zeros(given[name][1], dtype) if v is None else xp.asarray(v, dtype)
 
-        x = read("x0", x0, shape, shape)
-        actions = game.flat_to_padded(game.to_flat(x))
-        v = read("v0", v0, (r - 1,) + shape, (r - 1,) + shape)
-        v = game.flat_to_padded(game.to_flat(v)) if r > 1 else jnp.zeros((0, n_agents, m))
-        v = jnp.moveaxis(v, 0, 1).reshape(n_agents, r - 1, m)
+        actions = game.flat_to_padded(game.to_flat(value("x0")))
+        v = game.flat_to_padded(game.to_flat(value("v0")))
+        v = xp.moveaxis(v, 0, 1).reshape(n_agents, r - 1, m)
         orders = np.asarray(agents.orders)
-        v = jnp.where((np.arange(1, r)[None, :] < orders[:, None])[:, :, None], v, 0.0)
-        xi = read("xi0", xi0, (n_agents, q), (n_agents, q))
-        if w0 is not None and not hasattr(w0, "shape") and isinstance(w0, (list, tuple)):
-            if len(w0) != n_agents:
-                raise ValueError(
-                    f"`w0` as a list needs one entry per agent ({n_agents}), got {len(w0)}."
-                )
-            rows = []
-            for i, wi in enumerate(w0):
-                wi = jnp.asarray(wi, dtype).reshape(-1)
-                if wi.shape[0] != agents.exosystem_sizes[i]:
-                    raise ValueError(
-                        f"`w0[{i}]` must have the size of agent {i}'s exosystem state "
-                        f"({agents.exosystem_sizes[i]}), got {wi.shape[0]}."
-                    )
-                rows.append(jnp.pad(wi, (0, q - wi.shape[0])))
-            w0 = jnp.stack(rows) if rows else None
-        w = read("w0", w0, (n_agents, q), (n_agents, q))
-        if self.graph is None:
-            if estimates0 is not None:
-                raise ValueError(
-                    "`estimates0` is for partial information; pass a `graph` or drop it."
-                )
-            estimates = None
-        else:
-            est = read("estimates0", estimates0, (n_agents,) + shape, (n_agents,) + shape)
-            estimates = game.to_flat(est).reshape(n_agents, n)
-        return LoopState(
-            actions=actions, derivatives=v, observer=xi, estimates=estimates, exosystem=w
+        v = xp.where((np.arange(1, r)[None, :] < orders[:, None])[:, :, None], v, 0.0)
+        estimates = None
+        if self.graph is not None:
+            estimates = game.to_flat(value("estimates0")).reshape(n_agents, n)
+        state = LoopState(
+            actions=actions,
+            derivatives=v,
+            observer=value("xi0"),
+            estimates=estimates,
+            exosystem=value("w0"),
         )
+        return state if traced else jax.tree_util.tree_map(to_device, state)
 
     def equilibrium(self, x_star: ArrayLike) -> LoopState:
         """The equilibrium with $w = 0$: $x = x^*$, derivatives 0, estimates
@@ -331,8 +331,47 @@ class ClosedLoop(eqx.Module):
         return eqx.tree_at(lambda s: s.estimates, state, est, is_leaf=lambda x: x is None)
 
 
-def _check_finite(name: str, value: Array) -> None:
-    if isinstance(value, jax.core.Tracer):
-        return
-    if not np.all(np.isfinite(np.asarray(value))):  # numpy: no tracer inside a jit trace
+def _is_traced(x) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
+
+
+def _read(name: str, value, want: tuple[int, ...]):
+    """`value` (or `None`) checked to have shape `want` and finite entries: a numpy
+    array when concrete, the tracer itself when traced."""
+    if value is None:
+        return None
+    if _is_traced(value):
+        if jnp.shape(value) != want:
+            raise ValueError(f"`{name}` must have shape {want}, got {jnp.shape(value)}.")
+        return value
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"`{name}` must be an array of shape {want}, got {value!r:.80}."
+        ) from None
+    if array.shape != want:
+        raise ValueError(f"`{name}` must have shape {want}, got {array.shape}.")
+    if not np.all(np.isfinite(array)):
         raise ValueError(f"`{name}` holds NaN or inf; initial conditions must be finite.")
+    return array
+
+
+def _per_agent_exosystem_states(w0, sizes: tuple[int, ...], q: int):
+    """A list of `N` exosystem states of sizes $q_i$, zero-padded to shape `(N, q)`."""
+    if len(w0) != len(sizes):
+        raise ValueError(
+            f"`w0` as a list needs one entry per agent ({len(sizes)}), got {len(w0)}."
+        )
+    traced = _is_traced(w0)
+    xp = jnp if traced else np
+    rows = []
+    for i, wi in enumerate(w0):
+        wi = xp.reshape(xp.asarray(wi, float), (-1,))
+        if wi.shape[0] != sizes[i]:
+            raise ValueError(
+                f"`w0[{i}]` must have the size of agent {i}'s exosystem state "
+                f"({sizes[i]}), got {wi.shape[0]}."
+            )
+        rows.append(xp.pad(wi, (0, q - wi.shape[0])))
+    return xp.stack(rows) if rows else xp.zeros((len(sizes), q))

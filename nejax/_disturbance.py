@@ -9,6 +9,7 @@ import numpy as np
 import scipy.linalg
 
 from ._custom_types import Array, ArrayLike, Float
+from ._validate import to_device
 
 
 class Exosystem(eqx.Module):
@@ -26,8 +27,8 @@ class Exosystem(eqx.Module):
     D: Float[Array, "dim q"]
 
     def __init__(self, S: ArrayLike, D: ArrayLike):
-        S = jnp.asarray(S, jnp.result_type(float))
-        D = jnp.asarray(D, jnp.result_type(float))
+        dtype = jnp.result_type(float)
+        S, D = to_device(S, dtype), to_device(D, dtype)
         if S.ndim != 2 or S.shape[0] != S.shape[1]:
             raise ValueError(f"`S` must be a square (q, q) matrix, got shape {S.shape}.")
         if D.ndim != 2 or D.shape[1] != S.shape[0]:
@@ -144,17 +145,27 @@ def observer_gain(exosystem: Exosystem, poles: ArrayLike) -> Float[Array, "q dim
     """
     S, D = exosystem.S, exosystem.D
     q, dim = S.shape[0], D.shape[0]
-    poles = jnp.asarray(poles)
+    if isinstance(poles, jax.core.Tracer):
+        poles = jnp.asarray(poles)
+    else:
+        try:
+            poles = np.asarray(poles)
+        except (TypeError, ValueError):
+            raise TypeError(f"`poles` must be an array of q = {q} numbers, got {poles!r}.") from None
+        if poles.dtype.kind not in "iufc":
+            raise TypeError(f"`poles` must be numbers, got dtype {poles.dtype}.")
     if poles.ndim != 1 or poles.shape[0] != q:
         raise ValueError(
             f"`poles` must hold q = {q} values (the exosystem's state size), got shape "
             f"{poles.shape}."
         )
     if q == 0:
-        return jnp.zeros((0, dim), S.dtype)
+        return to_device(np.zeros((0, dim)), S.dtype)
     concrete = not isinstance(poles, jax.core.Tracer)
     if concrete:
         p = np.asarray(poles)
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"`poles` must be finite, got {p}.")
         if np.any(p.real >= 0):
             raise ValueError(
                 f"`poles` must lie in the open left half-plane, got {p}; "
@@ -188,7 +199,7 @@ def observer_gain(exosystem: Exosystem, poles: ArrayLike) -> Float[Array, "q dim
         K = xp.linalg.solve(T, G)
     except np.linalg.LinAlgError:  # numpy only; jnp returns non-finite values
         K = np.full((q, dim), np.nan)
-    K = jnp.asarray(K, dtype)
+    K = to_device(K, dtype)
     if concrete and not any(isinstance(a, jax.core.Tracer) for a in (S, D)):
         closed = np.asarray(S) - np.asarray(K) @ np.asarray(D)
         want = np.sort_complex(np.asarray(poles, complex))

@@ -1,7 +1,8 @@
 """Games: the agents' costs, pseudo-gradients and Nash equilibria."""
 
 from collections.abc import Callable, Sequence
-from typing import Optional, Union
+import numbers
+from typing import Any, Optional, Union
 
 import equinox as eqx
 import jax
@@ -9,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from . import _validate as check
 from ._custom_types import (
     Array,
     ArrayLike,
@@ -20,11 +22,7 @@ from ._custom_types import (
 
 
 class NashEquilibriumError(RuntimeError):
-    """Raised when the Nash-equilibrium root finder does not converge."""
-
-
-def _is_traced(x) -> bool:
-    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
+    """Raised when no Nash equilibrium is found, or the root found is not one."""
 
 
 class Game(eqx.Module):
@@ -33,11 +31,18 @@ class Game(eqx.Module):
     Costs come in one of two forms:
 
     - one vectorised callable `cost(i, x) -> scalar`, with `x` of shape `(N, dim)`
-      (every agent's action) and `i` a traced integer; all agents then have action
-      size `dim`, and tracing costs the same for `N = 5` or `N = 1000`;
+      (every agent's action) and `i` the agent's 0-based index, passed as a *traced*
+      integer (index arrays with it, `r[i]`, after making them JAX arrays; do not
+      use it in Python `if`s); all agents then have action size `dim`, and tracing
+      costs the same for `N = 5` or `N = 1000`;
     - a sequence of callables `[J_1, ..., J_N]`, each `J_i(x) -> scalar` on the
       stacked profile `x` of shape `(n,)`, `n = sum(action_sizes)`, for agents of
       different action sizes.
+
+    With `params`, every cost takes them as a last argument, `cost(i, x, params)` or
+    `J_i(x, params)`. They are data, not part of the compiled program: a sweep over
+    parameter values reuses one compilation, and `jax.vmap` / `jax.grad` over them
+    work through `nash_equilibrium`, `simulate` and `montecarlo`.
 
     **Arguments:**
 
@@ -45,11 +50,14 @@ class Game(eqx.Module):
     - `num_agents`: `N`, required with a vectorised cost.
     - `dim`: the common action size, with a vectorised cost (default 1).
     - `action_sizes`: the sizes $n_i$, with a sequence of costs (default all 1).
+    - `params`: a pytree of arrays passed to every cost (default `None`: costs take
+      no parameters). Python and numpy numbers in it become JAX arrays.
 
     Action profiles have shape `(N, dim)` for a vectorised cost and `(n,)` otherwise.
     """
 
     costs: Union[Callable, tuple[Callable, ...]] = eqx.field(static=True)
+    params: Any
     num_agents: int = eqx.field(static=True)
     action_sizes: tuple[int, ...] = eqx.field(static=True)
     vectorised: bool = eqx.field(static=True)
@@ -61,6 +69,7 @@ class Game(eqx.Module):
         dim: Optional[int] = None,
         *,
         action_sizes: Optional[Sequence[int]] = None,
+        params: Any = None,
     ):
         if callable(costs):
             if num_agents is None:
@@ -73,57 +82,74 @@ class Game(eqx.Module):
                     "`action_sizes` goes with a sequence of per-agent costs; with a "
                     "vectorised cost every agent has action size `dim`."
                 )
-            dim = 1 if dim is None else int(dim)
-            if int(num_agents) < 1 or dim < 1:
-                raise ValueError(
-                    f"`num_agents` and `dim` must be positive, got {num_agents} and {dim}."
-                )
+            num_agents = check.integer("num_agents", num_agents, minimum=1)
+            dim = 1 if dim is None else check.integer("dim", dim, minimum=1)
             self.costs = costs
-            self.num_agents = int(num_agents)
-            self.action_sizes = (dim,) * self.num_agents
+            self.num_agents = num_agents
+            self.action_sizes = (dim,) * num_agents
             self.vectorised = True
         else:
+            if isinstance(costs, (str, bytes)) or not isinstance(costs, Sequence):
+                raise TypeError(
+                    "`costs` must be a callable `cost(i, x)` or a sequence of callables "
+                    f"`J_i(x)`, got {type(costs).__name__}."
+                )
             costs = tuple(costs)
             if len(costs) == 0 or not all(callable(c) for c in costs):
-                raise ValueError(
+                raise TypeError(
                     "`costs` must be a callable `cost(i, x)` or a non-empty sequence of "
                     "callables `J_i(x)`."
                 )
-            if num_agents is not None and int(num_agents) != len(costs):
-                raise ValueError(
-                    f"`num_agents`={num_agents} but {len(costs)} costs were given."
-                )
+            if num_agents is not None:
+                num_agents = check.integer("num_agents", num_agents, minimum=1)
+                if num_agents != len(costs):
+                    raise ValueError(
+                        f"`num_agents`={num_agents} but {len(costs)} costs were given."
+                    )
             if dim is not None:
                 raise ValueError(
                     "`dim` goes with a vectorised cost; with a sequence of costs pass "
                     "`action_sizes=[n_1, ..., n_N]`."
                 )
-            sizes = (1,) * len(costs) if action_sizes is None else tuple(action_sizes)
-            if len(sizes) != len(costs) or any(int(s) < 1 for s in sizes):
+            if action_sizes is None:
+                sizes = (1,) * len(costs)
+            elif isinstance(action_sizes, Sequence) and not isinstance(action_sizes, str):
+                sizes = tuple(
+                    check.integer(f"action_sizes[{k}]", s, minimum=1)
+                    for k, s in enumerate(action_sizes)
+                )
+            else:
+                raise TypeError(
+                    f"`action_sizes` must be a sequence of positive integers, one per "
+                    f"cost, got {action_sizes!r}."
+                )
+            if len(sizes) != len(costs):
                 raise ValueError(
-                    f"`action_sizes` must hold one positive size per cost ({len(costs)}), "
-                    f"got {sizes}."
+                    f"`action_sizes` must hold one size per cost ({len(costs)}), got "
+                    f"{len(sizes)}: {sizes}."
                 )
             self.costs = costs
             self.num_agents = len(costs)
-            self.action_sizes = tuple(int(s) for s in sizes)
+            self.action_sizes = sizes
             self.vectorised = False
+        self.params = None if params is None else _as_arrays(params)
+        hint = ""
+        if not self.vectorised and action_sizes is None:
+            hint = (
+                " Every agent has action size 1 unless you pass "
+                "`action_sizes=[n_1, ..., n_N]`; is that missing?"
+            )
+        _check_costs(self, hint)
 
-    def __check_init__(self):
-        x = jax.ShapeDtypeStruct(self.profile_shape, jnp.result_type(float))
-        for i in range(1 if self.vectorised else self.num_agents):
-            try:
-                out = jax.eval_shape(lambda x, i=i: self._cost(i, x), x)
-            except Exception as error:  # noqa: BLE001 - re-raised with context
-                raise ValueError(
-                    f"`costs` could not be evaluated on a profile of shape "
-                    f"{self.profile_shape} (agent {i}): {error}"
-                ) from error
-            if out.shape != ():
-                raise ValueError(
-                    f"`costs` must return a scalar, but agent {i}'s cost returned shape "
-                    f"{out.shape}; reduce it to one number (for example with `jnp.sum`)."
-                )
+    def cost(self, i, x: Profile) -> Array:
+        """Agent `i`'s cost $J_i$ at the profile `x` (of the game's profile shape)."""
+        if self.vectorised:
+            if self.params is None:
+                return self.costs(i, x)
+            return self.costs(i, x, self.params)
+        if self.params is None:
+            return self.costs[i](x)
+        return self.costs[i](x, self.params)
 
     @property
     def num_actions(self) -> int:
@@ -144,11 +170,6 @@ class Game(eqx.Module):
     def offsets(self) -> tuple[int, ...]:
         return tuple(int(o) for o in np.cumsum((0,) + self.action_sizes[:-1]))
 
-    def _cost(self, i, x: Profile) -> Array:
-        if self.vectorised:
-            return self.costs(i, x)
-        return self.costs[i](x)
-
     # Layout helpers: a flat profile (n,) <-> padded per-agent actions (N, max size).
 
     def padded_index(self) -> tuple[np.ndarray, np.ndarray]:
@@ -166,7 +187,8 @@ class Game(eqx.Module):
         if self.vectorised:
             return flat.reshape(flat.shape[:-1] + (self.num_agents, self.max_action_size))
         idx, mask = self.padded_index()
-        return jnp.where(mask, flat[..., idx], 0.0)
+        xp = np if isinstance(flat, np.ndarray) else jnp
+        return xp.where(mask, flat[..., idx], 0.0)
 
     def padded_to_flat(self, padded: Array) -> Array:
         """`(..., N, max size)` padded actions to the `(..., n)` flat profile."""
@@ -193,10 +215,102 @@ class Game(eqx.Module):
         max_steps: int = 256,
         tol: Optional[float] = None,
     ) -> Profile:
-        """The Nash equilibrium; see [`nejax.nash_equilibrium`][]."""
+        """The Nash equilibrium; see `nejax.nash_equilibrium`."""
         return nash_equilibrium(
             self, x0, rtol=rtol, atol=atol, max_steps=max_steps, tol=tol
         )
+
+
+def _check_costs(game: "Game", hint: str) -> None:
+    """Evaluate the costs abstractly (`jax.eval_shape`, nothing compiles) with a traced
+    agent index: each must return a floating scalar."""
+    x = jax.ShapeDtypeStruct(game.profile_shape, jnp.result_type(float))
+    index = jax.ShapeDtypeStruct((), jax.dtypes.canonicalize_dtype(np.int64))
+    for k in range(1 if game.vectorised else game.num_agents):
+            try:
+                if game.vectorised:
+                    out = jax.eval_shape(lambda i, x: game.cost(i, x), index, x)
+                else:
+                    out = jax.eval_shape(lambda x, k=k: game.cost(k, x), x)
+            except jax.errors.TracerArrayConversionError as error:
+                raise TypeError(
+                    "`costs`: the cost converts a traced value to numpy "
+                    f"({type(error).__name__}). The agent index `i` and the profile "
+                    "`x` are JAX tracers: index JAX arrays with them (`r = "
+                    "jnp.asarray(r)` outside the cost), not numpy arrays."
+                ) from error
+            except jax.errors.ConcretizationTypeError as error:
+                raise TypeError(
+                    "`costs`: the cost uses a traced value in Python control flow "
+                    "(`if`, `int(...)`, ...). The agent index `i` and the profile `x` "
+                    "are JAX tracers: use `jnp.where` / `jax.lax.cond` instead."
+                ) from error
+            except Exception as error:  # noqa: BLE001 - re-raised with context
+                who = "the vectorised cost" if game.vectorised else f"agent {k}'s cost"
+                raise ValueError(
+                    f"`costs`: {who} could not be evaluated on a profile of shape "
+                    f"{game.profile_shape}: {type(error).__name__}: {error}.{hint}"
+                ) from error
+            who = "the cost" if game.vectorised else f"agent {k}'s cost"
+            if out.shape != ():
+                raise ValueError(
+                    f"`costs` must return a scalar, but {who} returned shape "
+                    f"{out.shape}; reduce it to one number (for example with `jnp.sum`)."
+                )
+            if not jnp.issubdtype(out.dtype, jnp.floating):
+                raise TypeError(
+                    f"`costs` must return a floating-point scalar, but {who} returned "
+                    f"dtype {out.dtype}; its gradient would not exist. Return a float "
+                    "(e.g. `1.0 * value`, or use float arrays in the cost)."
+                )
+
+
+def _as_arrays(params: Any) -> Any:
+    """`params` with every Python or numpy number turned into a JAX array."""
+
+    def leaf(x):
+        if isinstance(x, jax.Array):
+            return x
+        if isinstance(x, (bool, np.bool_)) or not isinstance(
+            x, (numbers.Number, np.ndarray, np.generic, list, tuple)
+        ):
+            raise TypeError(
+                f"`params` leaves must be arrays or numbers, got {type(x).__name__}; "
+                "close over other objects in the cost instead."
+            )
+        a = np.asarray(x)
+        if a.dtype.kind not in "iuf":
+            raise TypeError(f"`params` leaves must be numeric, got dtype {a.dtype}.")
+        return jnp.asarray(a, jnp.result_type(float) if a.dtype.kind == "f" else None)
+
+    return jax.tree_util.tree_map(leaf, params)
+
+
+def as_profile(game: Game, name: str, value: ArrayLike) -> np.ndarray:
+    """`value` as a numpy array of the game's profile shape; a per-agent list of
+    actions (sizes $n_i$) is stacked or concatenated into it."""
+    if isinstance(value, (list, tuple)) and len(value) == game.num_agents:
+        try:
+            parts = [np.asarray(v, dtype=float).reshape(-1) for v in value]
+        except (TypeError, ValueError):
+            parts = None
+        if parts is not None and [p.size for p in parts] == list(game.action_sizes):
+            return np.concatenate(parts).reshape(game.profile_shape)
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"`{name}` must be an array of the game's profile shape "
+            f"{game.profile_shape} or a list of {game.num_agents} actions of sizes "
+            f"{list(game.action_sizes)}, got {value!r:.80}."
+        ) from None
+    if array.shape != game.profile_shape:
+        raise ValueError(
+            f"`{name}` must have the game's profile shape {game.profile_shape} (or be "
+            f"a list of {game.num_agents} actions of sizes {list(game.action_sizes)}), "
+            f"got shape {array.shape}."
+        )
+    return array
 
 
 def own_gradients(game: Game, stacked: Stacked) -> PaddedActions:
@@ -214,7 +328,7 @@ def own_gradients(game: Game, stacked: Stacked) -> PaddedActions:
         profiles = stacked.reshape((game.num_agents,) + game.profile_shape)
 
         def one(i, x):
-            return jax.grad(lambda xi: game.costs(i, x.at[i].set(xi)))(x[i])
+            return jax.grad(lambda xi: game.cost(i, x.at[i].set(xi)))(x[i])
 
         return jax.vmap(one)(jnp.arange(game.num_agents), profiles)
     m = game.max_action_size
@@ -222,8 +336,8 @@ def own_gradients(game: Game, stacked: Stacked) -> PaddedActions:
     for i, (o, s) in enumerate(zip(game.offsets, game.action_sizes)):
         x = stacked[i]
         g = jax.grad(
-            lambda xi, x=x, i=i, o=o: game.costs[i](
-                jax.lax.dynamic_update_slice(x, xi, (o,))
+            lambda xi, x=x, i=i, o=o: game.cost(
+                i, jax.lax.dynamic_update_slice(x, xi, (o,))
             )
         )(x[o : o + s])
         rows.append(jnp.pad(g, (0, m - s)))
@@ -276,84 +390,227 @@ def nash_equilibrium(
     max_steps: int = 256,
     tol: Optional[float] = None,
 ) -> Profile:
-    """The Nash equilibrium $x^*$, the root of $F$, by `optimistix.Newton`.
+    """The Nash equilibrium $x^*$: the root of the pseudo-gradient $F$ at which every
+    agent's own Hessian $\\nabla^2_{ii} J_i$ is positive definite.
+
+    The root is found by `optimistix.Newton`; when Newton stalls (it can cycle on
+    strongly monotone games with strongly curved costs) by the trust-region
+    `optimistix.Dogleg` from `x0`, and, failing that, by integrating the
+    pseudo-gradient flow $\\dot x = -F(x)$ (diffrax, to a steady state) and polishing
+    with Newton. The root is then checked: $\\|F(x^*)\\| \\le$ `tol`, a finite and
+    non-singular Jacobian $J_F(x^*)$ (an isolated equilibrium), and positive definite
+    own Hessians (the diagonal blocks of $J_F$; otherwise the point is a maximum or
+    saddle of some agent's cost).
 
     **Arguments:**
 
     - `game`: the game.
-    - `x0`: initial guess (default zeros), of the game's profile shape. Pick one inside
-      the cost's domain.
-    - `rtol`, `atol`, `max_steps`: passed to `optimistix.Newton` / `root_find`.
-    - `tol`: the largest accepted residual $\\|F(x^*)\\|$ (default
-      `1e3 * atol`, at least `1e-6` in single precision).
+    - `x0`: initial guess (default zeros), of the game's profile shape or a list of
+      the agents' actions. Pick one inside the cost's domain.
+    - `rtol`, `atol`, `max_steps`: passed to the optimistix solvers.
+    - `tol`: the largest accepted residual $\\|F(x^*)\\|$ (default `1e3 * atol`, at
+      least `1e-6` in single precision).
 
     **Returns:** $x^*$, of the game's profile shape.
 
-    **Raises:** `NashEquilibriumError` (outside `jit`; an `EqxRuntimeError` inside)
-    when the residual $\\|F(x^*)\\|$ stays above `tol`, with the residual reached.
+    **Raises:** `NashEquilibriumError` when no root is found (with the residual each
+    method reached), when the Jacobian there is singular or not finite, or when the
+    root is a maximum or saddle of an agent's cost. Under `jit`/`vmap` (a traced game
+    or `x0`) only Newton and the trust region run, and a residual above `tol` raises
+    an `EqxRuntimeError`.
     """
+    if not isinstance(game, Game):
+        raise TypeError(f"`game` must be a `nejax.Game`, got {type(game).__name__}.")
+    rtol, atol = check.tolerances(rtol, atol)
+    max_steps = check.integer("max_steps", max_steps, minimum=1)
     dtype = jnp.result_type(float)
     if x0 is None:
         x0 = jnp.zeros(game.profile_shape, dtype)
-    x0 = jnp.asarray(x0, dtype)
-    if x0.shape != game.profile_shape:
-        raise ValueError(
-            f"`x0` must have the game's profile shape {game.profile_shape}, got {x0.shape}."
-        )
+    elif check.is_traced(x0):
+        x0 = jnp.asarray(x0, dtype)
+        if x0.shape != game.profile_shape:
+            raise ValueError(
+                f"`x0` must have the game's profile shape {game.profile_shape}, got "
+                f"{x0.shape}."
+            )
+    else:
+        x0 = jnp.asarray(check.finite_array("x0", as_profile(game, "x0", x0)), dtype)
     if tol is None:
         tol = max(1e3 * atol, 1e-6 if dtype == jnp.float32 else 0.0)
+    tol = check.positive("tol", tol)
 
-    x_star, res = _newton(game, x0, rtol, atol, max_steps)
-    ok = jnp.isfinite(res) & (res <= tol)
-    if _is_traced((x_star, res)):
+    if check.is_traced((game, x0)):
+        x_star, res = _solve_traced(game, x0, rtol, atol, max_steps, tol)
         return eqx.error_if(
             x_star,
-            ~ok,
-            "nash_equilibrium: the root finder did not reach ||F(x)|| <= tol; "
-            "pass a better `x0` inside the cost's domain or raise `max_steps`.",
+            ~(jnp.all(jnp.isfinite(x_star)) & jnp.isfinite(res) & (res <= tol)),
+            "nash_equilibrium: no root of F with ||F(x)|| <= tol was found (Newton and "
+            "a trust region); pass a better `x0` inside the cost's domain or raise "
+            "`max_steps`.",
         )
-    if not bool(ok):
+
+    x_star, res, res0, J = jax.device_get(_newton(game, x0, rtol, atol, max_steps))
+    if not np.isfinite(res0):
+        raise ValueError(
+            "`x0`: a cost or the pseudo-gradient F is NaN or inf at the initial guess; "
+            "start inside the cost's domain (pass `x0`)."
+        )
+    def found(x, res) -> bool:
+        return bool(np.all(np.isfinite(x)) and np.isfinite(res) and res <= tol)
+
+    tried = [f"Newton: {float(res):.3e}"]
+    if not found(x_star, res):
+        x_star, res = jax.device_get(_trust_region(game, x0, rtol, atol, max_steps))
+        tried.append(f"trust-region dogleg: {float(res):.3e}")
+        J = None
+    if not found(x_star, res):
+        x_flow = _gradient_flow(game, x0, rtol, atol)
+        x_star, res, _, J = jax.device_get(_newton(game, x_flow, rtol, atol, max_steps))
+        tried.append(f"pseudo-gradient flow + Newton: {float(res):.3e}")
+    if not found(x_star, res):
         raise NashEquilibriumError(
-            f"nash_equilibrium did not converge: residual ||F(x)|| = {float(res):.3e} "
-            f"> tol = {tol:.1e} after at most {max_steps} Newton steps. Pass a better "
-            "`x0` (inside the cost's domain), raise `max_steps`, or check that F is "
-            "strongly monotone (`nejax.certify`)."
+            f"nash_equilibrium did not converge: no root with ||F(x)|| <= tol = {tol:.1e} "
+            f"(residuals reached: {'; '.join(tried)}). Pass a better `x0` (inside the "
+            "cost's domain), raise `max_steps`, or check that the game has an "
+            "equilibrium (`nejax.certify` reports the monotonicity of F)."
         )
-    return x_star
+    if J is None:
+        J = np.asarray(_jacobian(game, jnp.asarray(x_star)))
+    if not np.all(np.isfinite(np.asarray(_cost_values(game, jnp.asarray(x_star))))):
+        raise NashEquilibriumError(
+            "nash_equilibrium: F vanishes at a point where a cost is NaN or inf, outside "
+            "the cost's domain; it is not an equilibrium. Start elsewhere (`x0`)."
+        )
+    _check_second_order(game, np.asarray(J))
+    return jnp.asarray(x_star)
+
+
+def _flat_residual(game: Game):
+    def residual(flat, _):
+        return game.to_flat(pseudo_gradient(game, game.to_profile(flat)))
+
+    return residual
+
+
+def _jacobian_at(game: Game, x: Array) -> Array:
+    return jax.jacfwd(lambda z: _flat_residual(game)(z, None))(game.to_flat(x))
+
+
+@eqx.filter_jit
+def _jacobian(game: Game, x: Array) -> Array:
+    return _jacobian_at(game, x)
+
+
+def _root_find(game: Game, solver, x0: Array, max_steps: int):
+    residual = _flat_residual(game)
+    sol = optx.root_find(
+        residual, solver, game.to_flat(x0), max_steps=max_steps, throw=False
+    )
+    value = sol.value
+    return game.to_profile(value), jnp.linalg.norm(residual(value, None))
+
+
+@eqx.filter_jit
+def _newton(game: Game, x0: Array, rtol: float, atol: float, max_steps: int):
+    """The Newton root, its residual, the residual at `x0` (NaN when a cost is not
+    finite there: outside its domain) and the Jacobian at the root."""
+    x, res = _root_find(game, optx.Newton(rtol=rtol, atol=atol), x0, max_steps)
+    res0 = jnp.linalg.norm(_flat_residual(game)(game.to_flat(x0), None))
+    res0 = jnp.where(jnp.all(jnp.isfinite(cost_values(game, x0))), res0, jnp.nan)
+    return x, res, res0, _jacobian_at(game, x)
+
+
+@eqx.filter_jit
+def _trust_region(game: Game, x0: Array, rtol: float, atol: float, max_steps: int):
+    return _root_find(game, optx.Dogleg(rtol=rtol, atol=atol), x0, 4 * max_steps)
+
+
+@eqx.filter_jit
+def _solve_traced(game: Game, x0, rtol, atol, max_steps, tol):
+    x, res = _root_find(game, optx.Newton(rtol=rtol, atol=atol), x0, max_steps)
+    return jax.lax.cond(
+        jnp.all(jnp.isfinite(x)) & jnp.isfinite(res) & (res <= tol),
+        lambda: (x, res),
+        lambda: _root_find(game, optx.Dogleg(rtol=rtol, atol=atol), x0, 4 * max_steps),
+    )
+
+
+@eqx.filter_jit
+def _gradient_flow(game: Game, x0: Array, rtol: float, atol: float) -> Array:
+    """$x$ at the steady state of $\\dot x = -F(x)$ from `x0` (or where the solve
+    stopped)."""
+    import diffrax
+
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, x, args: -pseudo_gradient(game, x)),
+        diffrax.Tsit5(),
+        0.0,
+        1e8,
+        None,
+        x0,
+        stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10),
+        event=diffrax.Event(diffrax.steady_state_event(rtol=rtol, atol=atol)),
+        max_steps=100_000,
+        throw=False,
+    )
+    return sol.ys[-1]
+
+
+_cost_values = eqx.filter_jit(lambda game, x: cost_values(game, x))
+
+
+def _check_second_order(game: Game, J: np.ndarray) -> None:
+    """Raise `NashEquilibriumError` unless the Jacobian at the root is finite and
+    non-singular and every agent's own Hessian block is positive definite."""
+    if not np.all(np.isfinite(J)):
+        raise NashEquilibriumError(
+            "nash_equilibrium: the Jacobian of F is not finite at the root found; the "
+            "costs are not twice differentiable there (or it lies on the edge of their "
+            "domain)."
+        )
+    eps = np.finfo(J.dtype).eps
+    singular = np.linalg.svd(J, compute_uv=False)
+    scale = max(float(singular[0]), np.finfo(J.dtype).tiny)
+    if singular[-1] <= eps**0.75 * scale:
+        raise NashEquilibriumError(
+            "nash_equilibrium: the Jacobian of F is singular at the root found "
+            f"(smallest singular value {singular[-1]:.3g}, largest {singular[0]:.3g}), so "
+            "the equilibrium is not isolated: some agent's cost does not depend on its "
+            "own action there (a constant cost gives F = 0 everywhere). Check the costs."
+        )
+    for i, (o, size) in enumerate(zip(game.offsets, game.action_sizes)):
+        block = J[o : o + size, o : o + size]
+        lowest = float(np.linalg.eigvalsh(0.5 * (block + block.T))[0])
+        if lowest <= eps**0.75 * scale:
+            kind = "a maximum or saddle" if lowest < 0 else "degenerate (not strict)"
+            raise NashEquilibriumError(
+                f"nash_equilibrium: the root of F found is {kind} for agent {i}: its own "
+                f"Hessian has eigenvalue {lowest:.3g} <= 0, so agent {i} would move "
+                "away. It is not a Nash equilibrium of costs that are minimised; check "
+                "the sign of the costs, or start elsewhere (`x0`)."
+            )
 
 
 def equilibrium_or_given(game: Game, x_star: Optional[ArrayLike], dtype) -> Array:
     """`x_star` checked against the game's profile shape, or the NE when it is `None`."""
     if x_star is None:
-        x_star = nash_equilibrium(game)
-    x_star = jnp.asarray(x_star, dtype)
-    if x_star.shape != game.profile_shape:
-        raise ValueError(
-            f"`x_star` must have the game's profile shape {game.profile_shape}, got "
-            f"{x_star.shape}."
-        )
-    return x_star
-
-
-@eqx.filter_jit
-def _newton(game: Game, x0: Array, rtol: float, atol: float, max_steps: int):
-    def residual(x, _):
-        return pseudo_gradient(game, x)
-
-    sol = optx.root_find(
-        residual,
-        optx.Newton(rtol=rtol, atol=atol),
-        x0,
-        max_steps=max_steps,
-        throw=False,
-    )
-    return sol.value, jnp.linalg.norm(residual(sol.value, None))
+        return nash_equilibrium(game)
+    if check.is_traced(x_star):
+        x_star = jnp.asarray(x_star, dtype)
+        if x_star.shape != game.profile_shape:
+            raise ValueError(
+                f"`x_star` must have the game's profile shape {game.profile_shape}, got "
+                f"{x_star.shape}."
+            )
+        return x_star
+    x_star = check.finite_array("x_star", as_profile(game, "x_star", x_star))
+    return jnp.asarray(x_star, dtype)
 
 
 def cost_values(game: Game, x: Profile) -> Array:
     """Every agent's cost $J_i(x)$, shape `(N,)`."""
     x = jnp.asarray(x)
     if game.vectorised:
-        return jax.vmap(lambda i: game.costs(i, x))(jnp.arange(game.num_agents))
-    return jnp.stack([c(x) for c in game.costs])
+        return jax.vmap(lambda i: game.cost(i, x))(jnp.arange(game.num_agents))
+    return jnp.stack([game.cost(i, x) for i in range(game.num_agents)])
 

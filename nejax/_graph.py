@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _validate as check
 from ._custom_types import Array, ArrayLike, Float, Int
 
 
@@ -34,10 +35,23 @@ class Graph(eqx.Module):
     receivers: Int[Array, " edges"]
 
     def __init__(self, adjacency: ArrayLike, *, senders=None, receivers=None):
-        adjacency = jnp.asarray(adjacency, jnp.result_type(float))
-        if adjacency.ndim < 2 or adjacency.shape[-1] != adjacency.shape[-2]:
+        if _is_concrete(adjacency) and not isinstance(adjacency, jax.Array):
+            try:
+                adjacency = np.asarray(adjacency, dtype=float)
+            except (TypeError, ValueError):
+                raise TypeError(
+                    "`adjacency` must be a square (N, N) array of non-negative edge "
+                    f"weights, got {adjacency!r:.80}."
+                ) from None
+        adjacency = check.to_device(adjacency, jnp.result_type(float))
+        if (
+            adjacency.ndim < 2
+            or adjacency.shape[-1] != adjacency.shape[-2]
+            or adjacency.shape[-1] < 1
+        ):
             raise ValueError(
-                f"`adjacency` must be a square (N, N) matrix, got shape {adjacency.shape}."
+                f"`adjacency` must be a square (N, N) matrix with N >= 1, got shape "
+                f"{adjacency.shape}."
             )
         if adjacency.ndim == 2 and _is_concrete(adjacency):
             _check_adjacency(np.asarray(adjacency))
@@ -49,8 +63,8 @@ class Graph(eqx.Module):
                 s, r = np.nonzero(~np.eye(n, dtype=bool))
             senders, receivers = s.astype(np.int32), r.astype(np.int32)
         self.adjacency = adjacency
-        self.senders = jnp.asarray(senders, jnp.int32)
-        self.receivers = jnp.asarray(receivers, jnp.int32)
+        self.senders = check.to_device(senders, jnp.int32)
+        self.receivers = check.to_device(receivers, jnp.int32)
 
     @property
     def num_nodes(self) -> int:
@@ -75,7 +89,7 @@ class Graph(eqx.Module):
     @classmethod
     def ring(cls, n: int) -> "Graph":
         """The cycle $1 - 2 - \\dots - n - 1$ (a path for `n = 2`)."""
-        _check_nodes(n, 2)
+        n = _check_nodes(n, 2)
         a = np.zeros((n, n))
         for i in range(n):
             j = (i + 1) % n
@@ -86,7 +100,7 @@ class Graph(eqx.Module):
     @classmethod
     def path(cls, n: int) -> "Graph":
         """The path $1 - 2 - \\dots - n$."""
-        _check_nodes(n, 1)
+        n = _check_nodes(n, 1)
         a = np.zeros((n, n))
         for i in range(n - 1):
             a[i, i + 1] = a[i + 1, i] = 1.0
@@ -95,7 +109,10 @@ class Graph(eqx.Module):
     @classmethod
     def star(cls, n: int, center: int = 0) -> "Graph":
         """Every node linked to `center` only."""
-        _check_nodes(n, 1)
+        n = _check_nodes(n, 1)
+        center = check.integer("center", center, minimum=0)
+        if center >= n:
+            raise ValueError(f"`center` must be a node index in [0, {n}), got {center}.")
         a = np.zeros((n, n))
         a[center, :] = a[:, center] = 1.0
         a[center, center] = 0.0
@@ -104,7 +121,7 @@ class Graph(eqx.Module):
     @classmethod
     def complete(cls, n: int) -> "Graph":
         """Every pair linked."""
-        _check_nodes(n, 1)
+        n = _check_nodes(n, 1)
         return cls(np.ones((n, n)) - np.eye(n))
 
     @classmethod
@@ -115,11 +132,13 @@ class Graph(eqx.Module):
         chosen earlier node) plus every other pair independently with probability
         `edge_probability`. Traceable, so `jax.vmap` over keys draws a family.
         """
-        _check_nodes(n, 1)
-        if not 0.0 <= edge_probability <= 1.0:
-            raise ValueError(
-                f"`edge_probability` must lie in [0, 1], got {edge_probability}."
-            )
+        n = _check_nodes(n, 1)
+        if not check.is_traced(edge_probability):
+            p = check.real("edge_probability", edge_probability, minimum=0.0)
+            if p > 1.0:
+                raise ValueError(f"`edge_probability` must lie in [0, 1], got {p:g}.")
+        if not check.is_traced(key):
+            check.prng_key("key", key)
         k_perm, k_parent, k_extra = jax.random.split(key, 3)
         order = jax.random.permutation(k_perm, n)
         positions = jnp.arange(1, n)
@@ -164,9 +183,8 @@ class Graph(eqx.Module):
         )
 
 
-def _check_nodes(n: int, minimum: int) -> None:
-    if int(n) < minimum:
-        raise ValueError(f"A graph needs at least {minimum} node(s), got `n`={n}.")
+def _check_nodes(n: int, minimum: int) -> int:
+    return check.integer("n", n, minimum=minimum)
 
 
 def _check_adjacency(a: np.ndarray) -> None:

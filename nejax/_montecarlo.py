@@ -8,7 +8,6 @@ from typing import Optional, Union
 
 import diffrax
 import jax
-from jax.flatten_util import ravel_pytree
 import jax.numpy as jnp
 import numpy as np
 
@@ -77,15 +76,18 @@ def montecarlo(
       so the *inputs* of trajectory `i` never depend on `chunk_size`, devices or
       processes. The *outputs* are bit-identical across chunk sizes, devices and
       processes for `method="linear"` and `"vmap"` (each trajectory is computed on
-      its own); with `"batched"` a chunk shares one step-size sequence, so a
+      its own; only the geometric-mean row of `envelope`, a sum over chunks, may
+      differ in the last bits); with `"batched"` a chunk shares one step-size sequence, so a
       trajectory's result depends on the other trajectories of its chunk, within
       the solver tolerance (`rtol`, `atol`) but not bit for bit.
     - `graphs`: `None` (full information), one `Graph`, a stacked batch (`Graph.stack`;
       trajectory `i` runs on graph `i % G`), or `RandomGraphs(...)` (one seeded random
       connected graph per trajectory).
     - `chunk_size`: trajectories per compiled call (default: `n` split into equal
-      chunks of at most 4096, 16384 on the linear path); the last chunk is padded,
-      so every chunk reuses one compilation. See `key` for what it may change.
+      chunks of at most 4096, 16384 on the linear path), rounded up to a multiple of
+      the devices with at least two trajectories per device; the last chunk is
+      padded, so every chunk reuses one compilation. See `key` for what it may
+      change.
     - `checkpoint`: a folder; each finished chunk is written there atomically, and a
       run restarted with the same arguments resumes from the finished chunks with
       bit-identical results. The folder is checked before anything runs; a chunk of
@@ -136,6 +138,11 @@ def montecarlo(
     max_steps = check.integer("max_steps", max_steps, minimum=1)
     divergence_bound = check.optional_positive("divergence_bound", divergence_bound)
     solver = check.solver(solver) or diffrax.Tsit5()
+    if method == "batched" and isinstance(solver, diffrax.AbstractImplicitSolver):
+        raise ValueError(
+            "`method='batched'` with an implicit solver would build one Jacobian for "
+            "the whole batch; use `method='vmap'` (or an explicit solver)."
+        )
     keep_ne_error = check.boolean("keep_ne_error", keep_ne_error)
     progress = check.boolean("progress", progress)
     max_linear_size = check.integer("max_linear_size", max_linear_size, minimum=0)
@@ -154,13 +161,15 @@ def montecarlo(
     template = rep_loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0)
     dtype = template.actions.dtype
     x_star = equilibrium_or_given(game, x_star, dtype)
-    state_size = int(ravel_pytree(template)[0].shape[0])
+    state_size = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(template))
     method = resolve_method(method, rep_loop, template, solver, state_size, max_linear_size)
 
     if chunk_size is None:
         largest = 16384 if method == "linear" else 4096
         chunk_size = -(-n // -(-n // largest))  # equal chunks of at most `largest`
-    chunk_size = -(-chunk_size // num_dev) * num_dev
+    # A whole number of trajectories per device, and at least two: XLA compiles a batch
+    # of one to a different program, whose roundoff differs in the last digits.
+    chunk_size = max(2, -(-chunk_size // num_dev)) * num_dev
     num_chunks = -(-n // chunk_size)
     proc, nproc = process_layout()
     if num_chunks < nproc:

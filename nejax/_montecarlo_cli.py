@@ -21,36 +21,33 @@ def disturbance_box(w0, spread: float):
 
 
 def run_montecarlo(args: argparse.Namespace) -> int:
-    """Run `nejax montecarlo`; returns 0 when every trajectory converged, 1 otherwise
-    (the results are written either way), 2 on bad arguments."""
+    """Run `nejax montecarlo` (arguments already checked by the parser); returns 0 when
+    every trajectory converged, 1 otherwise (the results are written either way)."""
     from . import _scenarios
     from ._montecarlo import montecarlo
 
-    try:
-        scenario = _scenarios.get(args.scenario)
-    except ValueError as error:
-        print(f"nejax montecarlo: {error}")
-        return 2
-    spread = float(getattr(args, "spread", 0.2))
-    if not spread >= 0:
-        print(f"nejax montecarlo: `--spread` must be >= 0, got {spread}.")
-        return 2
-    t1 = getattr(args, "t1", None) or scenario.t1
-    num_saves = getattr(args, "num_saves", None) or min(scenario.num_saves, 401)
-    W = disturbance_box(scenario.w0, spread)
+    scenario = _scenarios.get(args.scenario)
+    t1 = scenario.t1 if args.t1 is None else args.t1
+    num_saves = min(scenario.num_saves, 401) if args.num_saves is None else args.num_saves
+    W = disturbance_box(scenario.w0, args.spread)
+    print(
+        f"{args.scenario}: W = w0 +- {args.spread:g} (|w0| + 0.1 max|w0|), w0 = "
+        f"{np.round(np.asarray(scenario.w0), 4).tolist()}",
+        flush=True,
+    )
     result = montecarlo(
         scenario.game,
         scenario.agents["internal_model"],
         W,
-        int(args.n),
+        args.n,
         t1=t1,
-        key=jax.random.PRNGKey(int(args.seed)),
+        key=jax.random.PRNGKey(args.seed),
         graphs=scenario.graph,
-        chunk_size=getattr(args, "chunk_size", None),
-        checkpoint=getattr(args, "checkpoint", None),
-        tol=float(getattr(args, "tol", 1e-3)),
-        num_saves=int(num_saves),
-        method=getattr(args, "method", "auto"),
+        chunk_size=args.chunk_size,
+        checkpoint=args.checkpoint,
+        tol=args.tol,
+        num_saves=num_saves,
+        method=args.method,
         solver=scenario.solver,
         rtol=scenario.rtol,
         atol=scenario.atol,
@@ -59,16 +56,16 @@ def run_montecarlo(args: argparse.Namespace) -> int:
         xi0=scenario.xi0,
         estimates0=scenario.estimates0,
         x_star=scenario.x_star,
-        progress=not getattr(args, "quiet", False),
+        progress=not args.quiet,
     )
     out = Path(args.out)
     summary = result.save(out)
     result.save_plots(out)
     meta = {
         "scenario": args.scenario,
-        "n": int(args.n),
-        "seed": int(args.seed),
-        "spread": spread,
+        "n": args.n,
+        "seed": args.seed,
+        "spread": args.spread,
         "t1": float(t1),
         "W": {"low": np.asarray(W.low).tolist(), "high": np.asarray(W.high).tolist()},
     }

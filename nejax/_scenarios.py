@@ -16,11 +16,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _validate as check
 from ._agent import Agents
 from ._custom_types import Array, ArrayLike
 from ._disturbance import bias_and_tones, constant
 from ._game import Game, nash_equilibrium
 from ._graph import Graph
+from ._scenario_names import NAMES
 from ._simulate import simulate
 from ._solution import Solution
 
@@ -30,14 +32,6 @@ SCHEMES = ("disturbance_free", "gradient_play", "internal_model")
 `gradient_play`: the disturbed baseline without internal model; `internal_model`: the
 paper's agents."""
 
-NAMES = (
-    "sensor_velocity_full",
-    "sensor_velocity_partial",
-    "sensor_force_full",
-    "sensor_force_partial",
-    "osnr_full",
-    "osnr_partial",
-)
 
 SENSOR_REFERENCES = ((2.0, -2.0), (-2.0, -2.0), (-4.0, 2.0), (2.0, -4.0), (3.0, 3.0))
 # The ring 1-2-3-4-5-1 with chords 1-3 and 2-4 (0-based below): lambda_2 = 2. The plain
@@ -232,7 +226,7 @@ def sensor_network(
     `internal_model`.
     """
     partial = _information(information)
-    if order not in (1, 2):
+    if isinstance(order, bool) or order not in (1, 2):
         raise ValueError(
             f"`order` must be 1 (velocity-actuated) or 2 (force-actuated), got {order}."
         )
@@ -427,9 +421,7 @@ def osnr(
     **Returns:** a `Scenario` with schemes `gradient_play` and `internal_model`.
     """
     partial = _information(information)
-    n = int(num_channels)
-    if n < 2:
-        raise ValueError(f"`num_channels` must be at least 2, got {num_channels}.")
+    n = check.integer("num_channels", num_channels, minimum=2)
     i1 = np.arange(1, n + 1, dtype=float)
 
     def vec(name, value, default):

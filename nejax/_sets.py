@@ -51,6 +51,18 @@ class Box(eqx.Module):
         u = jax.random.uniform(key, (num,) + shape, low.dtype)
         return low[None] + (high - low)[None] * u
 
+    def mean(self, shape: tuple[int, ...]) -> Array:
+        """$\\mathbb{E}[w] = (\\mathrm{low} + \\mathrm{high}) / 2$, of shape `shape`."""
+        return jnp.broadcast_to((self.low + self.high) / 2, shape)
+
+    def second_moment(self, shape: tuple[int, ...]) -> Array:
+        """$\\mathbb{E}[w w^\\top]$ under the uniform distribution, of shape
+        `shape + shape`: $\\mathbb{E}[w]\\mathbb{E}[w]^\\top$ plus the diagonal
+        variances $(\\mathrm{high} - \\mathrm{low})^2 / 12$ (independent entries)."""
+        mean = self.mean(shape).reshape(-1)
+        var = jnp.broadcast_to((self.high - self.low) ** 2 / 12.0, shape).reshape(-1)
+        return (jnp.outer(mean, mean) + jnp.diag(var)).reshape(shape + shape)
+
 
 class Ball(eqx.Module):
     """The Euclidean ball $\\{w : \\|w - \\mathrm{center}\\| \\le \\mathrm{radius}\\}$ of
@@ -85,6 +97,21 @@ class Ball(eqx.Module):
         size = int(np.prod(shape))
         rho = self.radius * jax.random.uniform(k_rad, (num,), center.dtype) ** (1.0 / size)
         return center[None] + rho.reshape((num,) + (1,) * len(shape)) * direction
+
+    def mean(self, shape: tuple[int, ...]) -> Array:
+        """$\\mathbb{E}[w] = \\mathrm{center}$, of shape `shape`."""
+        return jnp.broadcast_to(self.center, shape)
+
+    def second_moment(self, shape: tuple[int, ...]) -> Array:
+        """$\\mathbb{E}[w w^\\top]$ under the uniform distribution on the ball in
+        $\\mathbb{R}^d$, $d$ = `prod(shape)` (all entries, as `sample` draws), of shape
+        `shape + shape`: $c c^\\top + \\frac{r^2}{d + 2} I$."""
+        center = self.mean(shape).reshape(-1)
+        d = center.shape[0]
+        eye = jnp.eye(d, dtype=center.dtype)
+        return (jnp.outer(center, center) + self.radius**2 / (d + 2) * eye).reshape(
+            shape + shape
+        )
 
 
 class RandomGraphs(eqx.Module):

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _validate as check
 from ._agent import Agents
 from ._closed_loop import ClosedLoop, LoopState
 from ._custom_types import ArrayLike, RealScalarLike
@@ -20,6 +21,7 @@ from ._solution import (
     OUTCOME_SUCCESSFUL,
     Solution,
 )
+from ._validate import is_traced
 
 
 def simulate(
@@ -81,22 +83,36 @@ def simulate(
     `jax.grad` (through `agents.K`, `agents.coefficients`) all work.
     """
     loop = ClosedLoop(game, agents, graph)
+    span_traced = is_traced((t0, t1))
+    t0, t1 = check.time_span(t0, t1)
+    if ts is None:
+        num_saves = check.integer("num_saves", num_saves, minimum=2)
+    elif not is_traced(ts):
+        ts = check.save_times(ts, t0, t1)
+    rtol, atol = check.tolerances(rtol, atol)
+    max_steps = check.integer("max_steps", max_steps, minimum=1)
+    solver = check.solver(solver) or diffrax.Tsit5()
+    adjoint = check.adjoint(adjoint) or diffrax.RecursiveCheckpointAdjoint()
+    if dt0 is not None and not is_traced(dt0):
+        dt0 = check.positive("dt0", dt0)
+    throw = check.boolean("throw", throw)
+    divergence_bound = check.optional_positive("divergence_bound", divergence_bound)
     y0 = loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0, w0=w0)
     dtype = y0.actions.dtype
+    if x_star is not None:
+        x_star = equilibrium_or_given(game, x_star, dtype)  # checked before any compile
     _check_costs_at(game, game.to_profile(game.padded_to_flat(y0.actions)))
+    x_star = equilibrium_or_given(game, x_star, dtype)
     t0 = jnp.asarray(t0, dtype)
     t1 = jnp.asarray(t1, dtype)
     if ts is None:
-        ts = jnp.linspace(0.0, 1.0, int(num_saves), dtype=dtype)
+        ts = jnp.linspace(0.0, 1.0, num_saves, dtype=dtype)
         relative = True
     else:
         ts = jnp.asarray(ts, dtype)
         if ts.ndim != 1:
             raise ValueError(f"`ts` must be a 1-d array of save times, got {ts.shape}.")
         relative = False
-    x_star = equilibrium_or_given(game, x_star, dtype)
-    solver = diffrax.Tsit5() if solver is None else solver
-    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     return _solve(
         loop,
         y0,
@@ -105,13 +121,14 @@ def simulate(
         ts,
         x_star,
         dt0,
+        jnp.asarray(rtol, dtype),
+        jnp.asarray(atol, dtype),
         solver=solver,
-        rtol=rtol,
-        atol=atol,
-        max_steps=int(max_steps),
+        max_steps=max_steps,
         adjoint=adjoint,
         throw=throw,
         relative=relative,
+        check_span=span_traced,
         divergence_bound=divergence_bound,
     )
 
@@ -144,16 +161,23 @@ def _solve(
     ts,
     x_star,
     dt0,
-    *,
-    solver,
     rtol,
     atol,
+    *,
+    solver,
     max_steps,
     adjoint,
     throw,
     relative,
+    check_span,
     divergence_bound,
 ) -> Solution:
+    if check_span:
+        t1 = eqx.error_if(
+            t1,
+            ~(jnp.isfinite(t0) & jnp.isfinite(t1) & (t1 > t0)),
+            "simulate: `t0` and `t1` must be finite with `t1` > `t0`.",
+        )
     if relative:
         ts = t0 + ts * (t1 - t0)
     event = None

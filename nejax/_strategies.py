@@ -470,11 +470,6 @@ def resolve_method(method, loop, template, solver, state_size, max_linear_size):
                 "its Jacobian differs between two random states; use `method='auto'`."
             )
         return "linear"
-    if method == "batched" and implicit:
-        raise ValueError(
-            "`method='batched'` with an implicit solver would build one Jacobian for "
-            "the whole batch; use `method='vmap'` (or an explicit solver)."
-        )
     if method != "auto":
         return method
     if state_size <= max_linear_size and is_affine(loop, template, key=jax.random.PRNGKey(1234)):

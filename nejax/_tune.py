@@ -24,6 +24,7 @@ from collections.abc import Callable
 import inspect
 import time
 from typing import Any, Optional, Union
+import warnings
 
 import diffrax
 import equinox as eqx
@@ -32,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from . import _validate as check
 from ._agent import Agents
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, Float, Int
@@ -391,7 +393,11 @@ class TuneResult(eqx.Module):
       left out of that step's mean), shape `(steps,)`.
     - `skipped`: steps whose gradient was not finite, so the update was not applied.
     - `validation_before`, `validation_after`: the loss on the held-out w(0) with the
-      starting and the tuned gains; `improvement` is $1 - $ after / before.
+      starting gains and with the returned ones; `improvement` is $1 - $ after /
+      before.
+    - `best_step`: the step whose gains are returned (0: the starting gains), the
+      one with the lowest held-out loss among `validation_steps`;
+      `validation_history`: the held-out loss at each of `validation_steps`.
     - `validation_failures_before`, `validation_failures_after`: failed held-out solves.
     - `wall_time`: seconds spent in the optimisation loop (compilation included).
     """
@@ -407,6 +413,9 @@ class TuneResult(eqx.Module):
     validation_after: Float[Array, ""]
     validation_failures_before: Int[Array, ""]
     validation_failures_after: Int[Array, ""]
+    best_step: int = eqx.field(static=True)
+    validation_steps: np.ndarray
+    validation_history: np.ndarray
     wall_time: float = eqx.field(static=True)
 
     @property
@@ -429,6 +438,7 @@ def tune(
     resample: bool = True,
     validation: Any = None,
     validation_size: int = 64,
+    validate_every: Optional[int] = None,
     tune_observer: bool = True,
     tune_prediction: bool = True,
     margin: float = 1e-3,
@@ -481,6 +491,10 @@ def tune(
     - `validation`: held-out $w(0)$: an array `(V, N, q)` or a sampler; default
       `validation_size` draws from `W` with a key disjoint from the training keys
       (required when `W` is an array). Graph samplers are redrawn for it likewise.
+    - `validate_every`: the held-out loss is measured before the first step, every
+      `validate_every` steps and after the last (default `max(1, steps // 5)`, about
+      20 % more work than training alone); `tune` returns the iterate with the lowest
+      held-out loss among those, and warns when the loss rose after it.
     - `tune_observer`, `tune_prediction`: which gains to tune.
     - `margin`: the admissibility margin $\\epsilon$ of `GainParameters`.
     - `x0`, `v0`, `xi0`, `estimates0`, `num_saves`, `solver`, `rtol`, `atol`, `dt0`,
@@ -498,40 +512,35 @@ def tune(
       a zero cotangent (0 * NaN).
     - `progress`: show a progress bar.
 
-    **Returns:** a `TuneResult`.
+    **Returns:** a `TuneResult` holding the best validated iterate.
     """
-    if not isinstance(game, Game):
-        raise ValueError(f"`game` must be a `nejax.Game`, got {type(game).__name__}.")
-    if not isinstance(agents, Agents):
-        raise ValueError(
-            f"`agents` must be a `nejax.Agents`, got {type(agents).__name__}."
-        )
-    steps = int(steps)
-    if steps < 0:
-        raise ValueError(f"`steps` must be >= 0, got {steps}.")
+    ClosedLoop(game, agents)  # checks the types and sizes of game and agents
+    steps = check.integer("steps", steps, minimum=0)
+    check.prng_key("key", key)
     if optimizer is None:
         optimizer = optax.adam(1e-2)
     if not isinstance(optimizer, optax.GradientTransformation):
-        raise ValueError(
+        raise TypeError(
             "`optimizer` must be an `optax.GradientTransformation` (e.g. "
             f"`optax.adam(1e-2)`), got {type(optimizer).__name__}."
         )
+    if batch_size is not None:
+        batch_size = check.integer("batch_size", batch_size, minimum=1)
+    resample = check.boolean("resample", resample)
+    validation_size = check.integer("validation_size", validation_size, minimum=1)
+    if validate_every is None:
+        validate_every = max(1, steps // 5)
+    validate_every = check.integer("validate_every", validate_every, minimum=1)
+    tune_observer = check.boolean("tune_observer", tune_observer)
+    tune_prediction = check.boolean("tune_prediction", tune_prediction)
+    margin = check.positive("margin", margin)
+    progress = check.boolean("progress", progress)
     loss_fn = _loss_function(loss)
-    n_a = game.num_agents
-    agents = agents.broadcast(n_a)
-    params0 = gain_parameters(
-        agents, observer=tune_observer, prediction=tune_prediction, margin=margin
-    )
-    initial_agents = agents_from_gains(params0, agents)
-    shape = (n_a, agents.exosystem_size)
-    x_star = equilibrium_or_given(game, x_star, jnp.result_type(float))
-    key_train, key_val = jax.random.split(key)
     if validation is None and not _is_sampler(W):
         raise ValueError(
             "`W` is a fixed array of w(0), so pass held-out disturbances as "
             "`validation=` (an array of shape (V, N, q) or a sampler)."
         )
-
     options = _options(
         t1,
         x0,
@@ -548,6 +557,15 @@ def tune(
         x_star,
         divergence_bound,
     )
+    n_a = game.num_agents
+    agents = agents.broadcast(n_a)
+    params0 = gain_parameters(
+        agents, observer=tune_observer, prediction=tune_prediction, margin=margin
+    )
+    initial_agents = agents_from_gains(params0, agents)
+    shape = (n_a, agents.exosystem_size)
+    options["x_star"] = equilibrium_or_given(game, options["x_star"], jnp.result_type(float))
+    key_train, key_val = jax.random.split(key)
 
     def loss_and_grad(params, w0s, weights, graph_batch):
         return _loss_and_grad(
@@ -619,6 +637,7 @@ def tune(
     params = params0
     opt_state = optimizer.init(params)
     history, failures, skipped = [], [], []
+    checked = [(0, float(val_before), params0, val_fail_before)]
     bar = None
     if progress:
         from tqdm import tqdm
@@ -631,6 +650,9 @@ def tune(
         history.append(value)
         failures.append(failed)
         skipped.append(skip)
+        if (s + 1) % validate_every == 0 or s + 1 == steps:
+            val, val_fail = validate(params)
+            checked.append((s + 1, float(val), params, val_fail))
         if bar is not None:
             bar.set_postfix(
                 loss=f"{float(value):.4g}", failed=int(failed), refresh=False
@@ -638,30 +660,44 @@ def tune(
             bar.update(1)
     if bar is not None:
         bar.close()
-    val_after, val_fail_after = validate(params)
     wall = time.perf_counter() - start
     # Every call above has the same structure: the simulator compiled at most once.
     assert eqx.debug.get_num_traces(_loss_and_grad_traced) - traces <= 1
+    best = min(checked, key=lambda c: c[1] if np.isfinite(c[1]) else np.inf)
+    best_step, val_after, best_params, val_fail_after = best
+    last_step, last_val = checked[-1][0], checked[-1][1]
+    if steps > 0 and not (last_val <= val_after):
+        warnings.warn(
+            f"tune: the held-out loss rose from {val_after:.5g} (step {best_step}) to "
+            f"{last_val:.5g} (step {last_step}); returning the gains of step "
+            f"{best_step}. Lower the learning rate, or validate more often "
+            "(`validate_every`).",
+            stacklevel=2,
+        )
     if progress:
         print(
-            f"validation loss: {float(val_before):.5g} -> {float(val_after):.5g} "
-            f"({100 * (1 - float(val_after) / float(val_before)):.1f} % lower)"
+            f"validation loss: {float(val_before):.5g} -> {val_after:.5g} "
+            f"({100 * (1 - val_after / float(val_before)):.1f} % lower; step "
+            f"{best_step} of {steps})"
         )
     as_array = lambda xs, dtype: jnp.asarray(  # noqa: E731
         np.asarray([np.asarray(x) for x in xs], dtype=dtype).reshape(len(xs))
     )
     return TuneResult(
-        agents=agents_from_gains(params, agents),
-        parameters=params,
+        agents=agents_from_gains(best_params, agents),
+        parameters=best_params,
         initial_agents=initial_agents,
         initial_parameters=params0,
         loss_history=as_array(history, float),
         failures=as_array(failures, np.int64),
         skipped=as_array(skipped, bool),
         validation_before=val_before,
-        validation_after=val_after,
+        validation_after=jnp.asarray(val_after),
         validation_failures_before=val_fail_before,
         validation_failures_after=val_fail_after,
+        best_step=best_step,
+        validation_steps=np.asarray([c[0] for c in checked]),
+        validation_history=np.asarray([c[1] for c in checked]),
         wall_time=wall,
     )
 
@@ -816,29 +852,33 @@ def _options(
     x_star,
     divergence_bound,
 ):
-    """`simulate`'s keywords, normalised so that equal settings hash equal under jit."""
+    """`simulate`'s keywords, checked and normalised so that equal settings hash equal
+    under jit."""
     dtype = jnp.result_type(float)
     if isinstance(xi0, str) and xi0 != "zero_estimate":
         raise ValueError(
             f"`xi0` must be None, an array of shape (N, q) or 'zero_estimate', got {xi0!r}."
         )
+    rtol, atol = check.tolerances(rtol, atol)
 
-    def array(x):
-        return x if x is None or isinstance(x, str) else jnp.asarray(x, dtype)
+    def array(name, x):
+        if x is None or isinstance(x, str) or check.is_traced(x):
+            return x
+        return jnp.asarray(check.finite_array(name, x), dtype)
 
     return dict(
-        t1=float(t1),
-        x0=array(x0),
-        v0=array(v0),
-        xi0=array(xi0),
-        estimates0=array(estimates0),
-        num_saves=int(num_saves),
-        solver=diffrax.Tsit5() if solver is None else solver,
-        rtol=float(rtol),
-        atol=float(atol),
-        dt0=None if dt0 is None else float(dt0),
-        max_steps=int(max_steps),
-        adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
-        x_star=jnp.asarray(x_star, dtype),
-        divergence_bound=None if divergence_bound is None else float(divergence_bound),
+        t1=check.positive("t1", t1),
+        x0=array("x0", x0),
+        v0=array("v0", v0),
+        xi0=array("xi0", xi0),
+        estimates0=array("estimates0", estimates0),
+        num_saves=check.integer("num_saves", num_saves, minimum=2),
+        solver=check.solver(solver) or diffrax.Tsit5(),
+        rtol=rtol,
+        atol=atol,
+        dt0=check.optional_positive("dt0", dt0),
+        max_steps=check.integer("max_steps", max_steps, minimum=1),
+        adjoint=check.adjoint(adjoint) or diffrax.RecursiveCheckpointAdjoint(),
+        x_star=array("x_star", x_star),
+        divergence_bound=check.optional_positive("divergence_bound", divergence_bound),
     )

@@ -67,16 +67,16 @@ def run_tune(args: argparse.Namespace) -> int:
 
     import nejax as nx
 
-    problem = tuning_problem(args.scenario, t1=getattr(args, "t1", None))
+    problem = tuning_problem(args.scenario, t1=args.t1)
     sc = problem.pop("scenario")
-    lr = float(getattr(args, "lr", None) or 0.1)
-    batch = int(getattr(args, "batch_size", None) or 8)
+    lr, batch = args.lr, args.batch_size
     result = nx.tune(
-        steps=int(args.steps),
-        key=jax.random.PRNGKey(int(args.seed)),
+        steps=args.steps,
+        key=jax.random.PRNGKey(args.seed),
         optimizer=optax.adam(lr),
         batch_size=batch,
-        validation_size=int(getattr(args, "validation_size", None) or 32),
+        validation_size=args.validation_size,
+        progress=not args.quiet,
         **problem,
     )
     out = pathlib.Path(args.out)

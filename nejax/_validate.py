@@ -24,6 +24,11 @@ def is_traced(value: Any) -> bool:
     )
 
 
+def _named(name: str) -> str:
+    """`name` in backticks, unless it already carries them (`"agent 2: `order`"`)."""
+    return name if "`" in name else f"`{name}`"
+
+
 def _show(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
@@ -37,23 +42,23 @@ def integer(name: str, value: Any, *, minimum: Optional[int] = None) -> int:
     are accepted.
     """
     if isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"`{name}` must be an integer, got the boolean {value!r}.")
+        raise TypeError(f"{_named(name)} must be an integer, got the boolean {value!r}.")
     try:
         out = operator.index(value)
     except TypeError:
         hint = ""
         if isinstance(value, numbers.Real) and math.isfinite(float(value)):
             hint = (
-                f" (pass `{name}={int(value)}`)"
+                f" (pass {int(value)})"
                 if float(value).is_integer()
                 else " with no fractional part"
             )
         raise TypeError(
-            f"`{name}` must be an integer, got {_show(value)} "
+            f"{_named(name)} must be an integer, got {_show(value)} "
             f"({type(value).__name__}); pass an int{hint}."
         ) from None
     if minimum is not None and out < minimum:
-        raise ValueError(f"`{name}` must be an integer >= {minimum}, got {out}.")
+        raise ValueError(f"{_named(name)} must be an integer >= {minimum}, got {out}.")
     return int(out)
 
 
@@ -68,24 +73,24 @@ def real(
     """`value` as a Python `float`: a real number, finite unless `finite=False`, and
     `>= minimum` (`> minimum` with `exclusive=True`)."""
     if isinstance(value, (bool, np.bool_)) or isinstance(value, (str, bytes)):
-        raise TypeError(f"`{name}` must be a real number, got {_show(value)}.")
+        raise TypeError(f"{_named(name)} must be a real number, got {_show(value)}.")
     try:
         array = np.asarray(value)
     except Exception:  # noqa: BLE001 - anything that is not array-like
         array = None
     if array is None or array.shape != () or array.dtype.kind not in "iuf":
         raise TypeError(
-            f"`{name}` must be a real number, got {_show(value)} "
+            f"{_named(name)} must be a real number, got {_show(value)} "
             f"({type(value).__name__})."
         )
     out = float(array)
     if math.isnan(out) or (finite and math.isinf(out)):
-        raise ValueError(f"`{name}` must be a finite number, got {out}.")
+        raise ValueError(f"{_named(name)} must be a finite number, got {out}.")
     if minimum is not None:
         bad = out <= minimum if exclusive else out < minimum
         if bad:
             relation = ">" if exclusive else ">="
-            raise ValueError(f"`{name}` must be {relation} {minimum:g}, got {out:g}.")
+            raise ValueError(f"{_named(name)} must be {relation} {minimum:g}, got {out:g}.")
     return out
 
 
@@ -102,7 +107,7 @@ def optional_positive(name: str, value: Any) -> Optional[float]:
 def boolean(name: str, value: Any) -> bool:
     """`True` or `False` (numpy booleans too), nothing else."""
     if not isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"`{name}` must be True or False, got {_show(value)}.")
+        raise TypeError(f"{_named(name)} must be True or False, got {_show(value)}.")
     return bool(value)
 
 
@@ -110,7 +115,7 @@ def choice(name: str, value: Any, choices: tuple) -> Any:
     """One of `choices`."""
     if not isinstance(value, str) or value not in choices:
         options = ", ".join(repr(c) for c in choices)
-        raise ValueError(f"`{name}` must be one of {options}; got {_show(value)}.")
+        raise ValueError(f"{_named(name)} must be one of {options}; got {_show(value)}.")
     return value
 
 
@@ -173,16 +178,16 @@ def solver(value: Any, *, name: str = "solver") -> Any:
         return value
     if isinstance(value, type) and issubclass(value, diffrax.AbstractSolver):
         raise TypeError(
-            f"`{name}` must be a solver instance: pass `diffrax.{value.__name__}()`, "
+            f"{_named(name)} must be a solver instance: pass `diffrax.{value.__name__}()`, "
             "not the class."
         )
     if isinstance(value, str):
         raise TypeError(
-            f"`{name}` must be a diffrax solver instance such as `diffrax.Tsit5()`, "
+            f"{_named(name)} must be a diffrax solver instance such as `diffrax.Tsit5()`, "
             f"not the string {value!r}."
         )
     raise TypeError(
-        f"`{name}` must be a diffrax solver instance such as `diffrax.Tsit5()`, got "
+        f"{_named(name)} must be a diffrax solver instance such as `diffrax.Tsit5()`, got "
         f"{type(value).__name__}."
     )
 
@@ -205,10 +210,10 @@ def finite_array(name: str, value: Any) -> np.ndarray:
         array = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as error:
         raise TypeError(
-            f"`{name}` must be an array of real numbers, got {_show(value)} ({error})."
+            f"{_named(name)} must be an array of real numbers, got {_show(value)} ({error})."
         ) from None
     if not np.all(np.isfinite(array)):
-        raise ValueError(f"`{name}` holds NaN or inf; it must be finite.")
+        raise ValueError(f"{_named(name)} holds NaN or inf; it must be finite.")
     return array
 
 
@@ -219,7 +224,7 @@ def prng_key(name: str, key: Any):
 
     if isinstance(key, numbers.Integral) and not isinstance(key, bool):
         raise TypeError(
-            f"`{name}` must be a PRNG key, got the integer {key}; pass "
+            f"{_named(name)} must be a PRNG key, got the integer {key}; pass "
             f"`{name}=jax.random.key({key})`."
         )
     try:
@@ -229,12 +234,26 @@ def prng_key(name: str, key: Any):
     if array is not None and jax.dtypes.issubdtype(array.dtype, jax.dtypes.prng_key):
         if array.shape != ():
             raise ValueError(
-                f"`{name}` must be one PRNG key, got a batch of shape {array.shape}."
+                f"{_named(name)} must be one PRNG key, got a batch of shape {array.shape}."
             )
         return jax.random.key_data(array)
     if array is None or array.shape != (2,) or array.dtype != jnp.uint32:
         raise TypeError(
-            f"`{name}` must be a PRNG key (`jax.random.key(0)` or "
+            f"{_named(name)} must be a PRNG key (`jax.random.key(0)` or "
             f"`jax.random.PRNGKey(0)`), got {_show(key)}."
         )
     return array
+
+
+def to_device(value: Any, dtype: Any = None):
+    """`value` as a JAX array: `jax.device_put` of a numpy array when it is concrete
+    (`jnp.asarray` of a host value compiles a small kernel per shape), `jnp.asarray`
+    when it is traced."""
+    import jax
+    import jax.numpy as jnp
+
+    if is_traced(value):
+        return jnp.asarray(value, dtype)
+    if isinstance(value, jax.Array) and (dtype is None or value.dtype == dtype):
+        return value
+    return jax.device_put(np.asarray(value, dtype))

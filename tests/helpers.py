@@ -44,3 +44,28 @@ def quadratic_game(Q, r, action_sizes=None):
         return cost
 
     return nx.Game([make(int(o), s) for o, s in zip(offsets, sizes)], action_sizes=sizes)
+
+
+class CompileCounter:
+    """Counts XLA compilations (`jax.monitoring`'s backend-compile events) while
+    active: `with COMPILES as c: ...; c.count`."""
+
+    def __init__(self):
+        self.count = 0
+        self._active = False
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+
+    def _listen(self, event, duration, **kwargs):
+        if self._active and event == "/jax/core/compile/backend_compile_duration":
+            self.count += 1
+
+    def __enter__(self):
+        self.count, self._active = 0, True
+        return self
+
+    def __exit__(self, *exc):
+        self._active = False
+        return False
+
+
+COMPILES = CompileCounter()

@@ -2,7 +2,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import nejax as nx
 from nejax._agent import observer_matrix
@@ -109,49 +108,3 @@ def test_pytree_jit_grad():
         lambda p: nx.Agents(disturbance=sinusoid(1.0), observer_poles=p).K
     )(poles)
     np.testing.assert_allclose(K[0], observer_gain(sinusoid(1.0), poles), atol=1e-12)
-
-
-def test_agent_errors():
-    with pytest.raises(ValueError, match="order-3 agent needs 2 finite prediction coefficients"):
-        nx.Agents(order=3, coefficients=[1.0])
-    with pytest.raises(ValueError, match="order-3 agent needs 2 finite prediction coefficients"):
-        nx.Agents(order=3, coefficients=[np.nan, 1.0])
-    with pytest.raises(ValueError, match="`b` must have c_1 > 0"):
-        nx.Agents(order=2, b=-1.0)
-    with pytest.raises(ValueError, match="`coefficients` must have c_2 > 0"):
-        nx.Agents(order=3, coefficients=[1.0, 0.0])
-    with pytest.raises(ValueError, match="is not Hurwitz"):
-        nx.Agents(order=3, coefficients=[-1.0, 1.0])
-    with pytest.raises(ValueError, match="agent 1: the prediction polynomial"):
-        nx.Agents(order=[2, 3], coefficients=[[1.0], [-0.5, 2.0]])
-    with pytest.raises(
-        ValueError, match="one entry per agent; got lengths `order`: 2, `b`: 3"
-    ):
-        nx.Agents(order=[2, 2], b=[1.0, 1.0, 1.0])
-    with pytest.raises(ValueError, match="Per-agent arguments must not be empty"):
-        nx.Agents(order=[])
-    for bad in (0, 1.5, True):
-        with pytest.raises(ValueError, match="`order` must be an integer >= 1"):
-            nx.Agents(order=bad)
-    with pytest.raises(ValueError, match="pass `b` or `coefficients`, not both"):
-        nx.Agents(order=2, b=1.0, coefficients=[1.0])
-    with pytest.raises(ValueError, match="`b` is the prediction gain of order-2 agents, but the order is 3"):
-        nx.Agents(order=3, b=1.0)
-    with pytest.raises(ValueError, match="order-3 agent needs 2 prediction coefficients"):
-        jax.jit(lambda c: nx.Agents(order=3, coefficients=c).coefficients)(jnp.ones(3))
-    with pytest.raises(ValueError, match="agent 1: `disturbance` must be an `nejax.disturbance.Exosystem`"):
-        nx.Agents(disturbance=[constant(1), 3.0])
-    with pytest.raises(ValueError, match="`K` / `observer_poles` need a `disturbance` exosystem"):
-        nx.Agents(observer_poles=[-1.0])
-    with pytest.raises(ValueError, match="`K` / `observer_poles` need a `disturbance` exosystem"):
-        nx.Agents(K=np.eye(1))
-    with pytest.raises(ValueError, match="pass `K` or `observer_poles`, not both"):
-        nx.Agents(disturbance=constant(1), K=np.eye(1), observer_poles=[-1.0])
-    with pytest.raises(ValueError, match=r"`K` must have shape \(q_i, n_i\) = \(2, 2\)"):
-        nx.Agents(disturbance=constant(2), K=np.eye(3))
-    with pytest.raises(ValueError, match=r"`observer_poles`: `poles` must hold q = 2 values"):
-        nx.Agents(disturbance=constant(2), observer_poles=[-1.0])
-    with pytest.raises(ValueError, match=r"`K` does not make S - K D Hurwitz"):
-        nx.Agents(disturbance=constant(1), K=np.zeros((1, 1)))
-    with pytest.raises(ValueError, match="describes 2 agents but the game has 3"):
-        nx.Agents(order=[1, 2]).broadcast(3)

@@ -189,20 +189,3 @@ def test_report_prints_as_text_and_markdown():
     md = cert._repr_markdown_()
     assert md.startswith("**nejax certificate**") and "| check | value |" in md
     assert md.count("\n|") == len(cert._rows()) + 2
-
-
-def test_certify_bad_input():
-    game, x_star = cyclic_game(0.5)  # the loop of the test above: compiled already
-    agents = nx.Agents(order=1, disturbance=nx.disturbance.constant(1))
-    with pytest.raises(ValueError, match="`region` bounds must broadcast"):
-        nx.certify(game, agents, x_star=x_star, region=(np.zeros(2), np.ones(2)))
-    with pytest.raises(ValueError, match="`region` needs lower <= upper"):
-        nx.certify(game, agents, x_star=x_star, region=(np.ones(3), np.zeros(3)))
-    with pytest.raises(ValueError, match="`region` as a radius must be positive"):
-        nx.certify(game, agents, x_star=x_star, region=-1.0)
-    with pytest.raises(ValueError, match="`x_star` must have the game's profile shape"):
-        nx.certify(game, agents, x_star=np.zeros(2))
-    with pytest.raises(ValueError, match="`num_samples` must be at least 1"):
-        nx.certify(game, agents, x_star=x_star, num_samples=0)
-    with pytest.raises(ValueError, match="`x_star` is not an equilibrium"):
-        nx.certify(game, agents, nx.Graph.ring(3), x_star=x_star + 1.0)

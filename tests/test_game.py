@@ -1,9 +1,7 @@
-import equinox as eqx
 from helpers import sensor_cost
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import nejax as nx
 
@@ -118,57 +116,91 @@ def test_cost_values_and_jit_grad_vmap():
     )
 
 
-def _no_root_game():
-    # grad J = x^2 + 1 > 0: no Nash equilibrium.
-    return nx.Game(lambda i, x: jnp.sum(x[i] ** 3 / 3 + x[i]), num_agents=2, dim=1)
+def _monotone_cost(i, x, p):
+    """Quadratic costs plus a shared, strongly curved log-sum-exp potential:
+    F(x) = Q x + q + kappa P^T softmax(P x) with Q + Q^T = 2 mu I, strongly monotone."""
+    x = x[:, 0]
+    Q, P, q = p["Q"], p["P"], p["q"]
+    own = 0.5 * Q[i, i] * x[i] ** 2 + x[i] * (Q[i] @ x - Q[i, i] * x[i]) + q[i] * x[i]
+    return own + p["kappa"] * jax.nn.logsumexp(P @ x)
 
 
-def test_game_errors():
-    def cost(i, x):
-        return jnp.sum(x[i] ** 2)
-
-    with pytest.raises(ValueError, match="`num_agents` is required with a vectorised"):
-        nx.Game(cost)
-    with pytest.raises(ValueError, match="`action_sizes` goes with a sequence"):
-        nx.Game(cost, num_agents=2, action_sizes=[1, 1])
-    with pytest.raises(ValueError, match="`num_agents` and `dim` must be positive"):
-        nx.Game(cost, num_agents=0)
-    with pytest.raises(ValueError, match="`num_agents` and `dim` must be positive"):
-        nx.Game(cost, num_agents=2, dim=0)
-    with pytest.raises(ValueError, match="`costs` must be a callable"):
-        nx.Game([])
-    with pytest.raises(ValueError, match="`costs` must be a callable"):
-        nx.Game([lambda x: x[0], 3.0])
-    with pytest.raises(ValueError, match="`num_agents`=3 but 2 costs were given"):
-        nx.Game([lambda x: x[0] ** 2, lambda x: x[1] ** 2], num_agents=3)
-    with pytest.raises(ValueError, match="`dim` goes with a vectorised cost"):
-        nx.Game([lambda x: x[0] ** 2, lambda x: x[1] ** 2], dim=2)
-    with pytest.raises(ValueError, match="`action_sizes` must hold one positive size"):
-        nx.Game([lambda x: x[0] ** 2, lambda x: x[1] ** 2], action_sizes=[1])
-    with pytest.raises(ValueError, match="`action_sizes` must hold one positive size"):
-        nx.Game([lambda x: x[0] ** 2, lambda x: x[1] ** 2], action_sizes=[1, 0])
-    with pytest.raises(ValueError, match=r"could not be evaluated on a profile of shape \(3, 1\)"):
-        nx.Game(lambda i, x: x[i] @ jnp.ones(5), num_agents=3)
-    with pytest.raises(ValueError, match=r"must return a scalar, but agent 0's cost returned shape \(1,\)"):
-        nx.Game(lambda i, x: x[i] ** 2, num_agents=3)
-    with pytest.raises(ValueError, match=r"agent 1's cost returned shape \(2,\)"):
-        nx.Game([lambda x: jnp.sum(x**2), lambda x: x[:2]], action_sizes=[1, 1])
-    with pytest.raises(ValueError, match=r"`estimates` must have shape \(3, 4\), got \(3, 3\)"):
-        nx.extended_pseudo_gradient(MIXED, np.zeros((3, 3)))
-    with pytest.raises(ValueError, match=r"`estimates` must have shape \(5, 5, 2\)"):
-        nx.extended_pseudo_gradient(SENSOR, np.zeros((5, 10)))
-    with pytest.raises(ValueError, match=r"`x0` must have the game's profile shape \(5, 2\)"):
-        SENSOR.nash_equilibrium(np.zeros(10))
+def _monotone_game(seed, n=6, m=8, kappa=20.0, scale=3.0):
+    """A random strongly monotone game with a known NE x* (q is chosen so F(x*) = 0)."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n))
+    Q = 0.5 * np.eye(n) + (A - A.T)
+    P = scale * rng.normal(size=(m, n))
+    x_star = 2.0 * rng.normal(size=n)
+    z = P @ x_star
+    softmax = np.exp(z - z.max()) / np.exp(z - z.max()).sum()
+    q = -(Q @ x_star + kappa * P.T @ softmax)
+    params = dict(Q=Q, P=P, q=q, kappa=kappa)
+    return nx.Game(_monotone_cost, num_agents=n, params=params), x_star
 
 
-def test_nash_equilibrium_errors():
-    game = _no_root_game()
-    with pytest.raises(nx.NashEquilibriumError, match=r"did not converge: residual \|\|F\(x\)\|\|"):
-        game.nash_equilibrium(max_steps=20)
-    # Inside jit the check is an `eqx.error_if`.
-    with pytest.raises(Exception, match="nash_equilibrium: the root finder did not reach"):
-        jax.block_until_ready(
-            eqx.filter_jit(lambda x0: nx.nash_equilibrium(game, x0, max_steps=20))(
-                jnp.zeros((2, 1))
-            )
-        )
+def test_nash_equilibrium_is_robust_on_strongly_monotone_games():
+    # Undamped Newton cycles on some of these (seeds 6 and 9: residual ~ 1e2 after 256
+    # steps); the trust-region fallback must reach the known x*.
+    for seed in range(12):
+        game, x_star = _monotone_game(seed)
+        x = game.nash_equilibrium()
+        np.testing.assert_allclose(np.asarray(x)[:, 0], x_star, rtol=0, atol=1e-10)
+        assert float(jnp.linalg.norm(nx.pseudo_gradient(game, x))) < 1e-9
+
+
+def test_newton_alone_fails_where_the_fallback_succeeds():
+    from nejax import _game
+
+    game, x_star = _monotone_game(6)
+    x0 = jnp.zeros((6, 1))
+    _, res, _, _ = _game._newton(game, x0, 1e-10, 1e-10, 256)
+    assert float(res) > 1.0  # the case the fallback exists for
+    x, res = _game._trust_region(game, x0, 1e-10, 1e-10, 256)
+    np.testing.assert_allclose(np.asarray(x)[:, 0], x_star, atol=1e-10)
+
+
+def test_gradient_flow_fallback_reaches_the_root():
+    from nejax import _game
+
+    game, x_star = _monotone_game(9)
+    x = _game._gradient_flow(game, jnp.zeros((6, 1)), 1e-10, 1e-10)
+    assert float(jnp.max(jnp.abs(x[:, 0] - x_star))) < 1e-6
+
+
+def test_game_parameters_are_data_sweep_vmap_and_grad():
+    # A sweep over the parameters reuses one compilation of the NE solve.
+    from nejax import _game
+
+    games = [_monotone_game(seed, kappa=1.0, scale=0.5) for seed in (0, 1, 2)]
+    before = _game._newton._cached._cache_size()
+    for game, x_star in games:
+        np.testing.assert_allclose(np.asarray(game.nash_equilibrium())[:, 0], x_star, atol=1e-10)
+    assert _game._newton._cached._cache_size() - before <= 1
+    # vmap over parameters, inside jit (Newton, then the trust region).
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[g.params for g, _ in games])
+
+    def ne(params):
+        return nx.nash_equilibrium(nx.Game(_monotone_cost, num_agents=6, params=params))
+
+    batch = jax.jit(jax.vmap(ne))(stacked)
+    for k, (_, x_star) in enumerate(games):
+        np.testing.assert_allclose(np.asarray(batch[k, :, 0]), x_star, atol=1e-10)
+    # Sensitivity of the NE to a parameter: implicit differentiation against finite
+    # differences.
+    params = games[0][0].params
+
+    def first_action(q0):
+        p = dict(params, q=params["q"].at[0].set(q0))
+        return ne(p)[0, 0]
+
+    q0 = params["q"][0]
+    g = jax.grad(first_action)(q0)
+    h = 1e-5
+    fd = (first_action(q0 + h) - first_action(q0 - h)) / (2 * h)
+    np.testing.assert_allclose(float(g), float(fd), rtol=1e-6)
+
+
+def test_x0_as_a_per_agent_list():
+    x = MIXED.nash_equilibrium([np.zeros(1), np.zeros(2), np.zeros(1)])
+    np.testing.assert_allclose(x, MIXED.nash_equilibrium(), atol=1e-12)

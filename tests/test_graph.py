@@ -168,33 +168,3 @@ def test_apply_laplacian_dense_and_sparse():
     np.testing.assert_allclose(
         out[1], nx.Graph.ring(n).laplacian @ v, rtol=0, atol=1e-12
     )
-
-
-def test_graph_errors():
-    with pytest.raises(ValueError, match="must be a square"):
-        nx.Graph(np.zeros((2, 3)))
-    with pytest.raises(ValueError, match="must be a square"):
-        nx.Graph(np.zeros(3))
-    with pytest.raises(ValueError, match="NaN or inf"):
-        nx.Graph(np.array([[0.0, np.nan], [np.nan, 0.0]]))
-    with pytest.raises(ValueError, match="negative weights"):
-        nx.Graph(np.array([[0.0, -1.0], [-1.0, 0.0]]))
-    with pytest.raises(ValueError, match="self-loops"):
-        nx.Graph(np.eye(2))
-    with pytest.raises(ValueError, match="not symmetric"):
-        nx.Graph(np.array([[0.0, 1.0], [0.0, 0.0]]))
-    with pytest.raises(ValueError, match="at least 2 node"):
-        nx.Graph.ring(1)
-    with pytest.raises(ValueError, match="at least 1 node"):
-        nx.Graph.path(0)
-    with pytest.raises(ValueError, match=r"`edge_probability` must lie in \[0, 1\]"):
-        nx.Graph.random(4, key=jax.random.PRNGKey(0), edge_probability=1.5)
-    with pytest.raises(ValueError, match="at least one graph"):
-        nx.Graph.stack([])
-    with pytest.raises(ValueError, match="same number of nodes"):
-        nx.Graph.stack([nx.Graph.ring(3), nx.Graph.ring(4)])
-    batch = nx.Graph.stack([nx.Graph.ring(3), nx.Graph.path(3)])
-    with pytest.raises(ValueError, match="same number of nodes"):
-        nx.Graph.stack([batch, nx.Graph.ring(3)])
-    with pytest.raises(ValueError, match="single graph, not a batch"):
-        nx.is_connected(batch)

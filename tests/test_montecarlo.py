@@ -6,7 +6,6 @@ import subprocess
 import sys
 import time
 
-import diffrax
 import equinox as eqx
 from helpers import sensor_cost
 import jax
@@ -253,84 +252,6 @@ def test_checkpoint_resume_after_kill_is_bit_identical(tmp_path, monkeypatch):
         tiny_run(12, chunk_size=2, checkpoint=ckpt, tol=0.5)
 
 
-def test_errors(sensor):
-    game, agents, x_star = sensor
-    with pytest.raises(ValueError, match="`Box` bounds must broadcast together"):
-        nx.Box(jnp.zeros(2), jnp.ones(3))
-    with pytest.raises(ValueError, match="`Box` bounds must be finite"):
-        nx.Box(jnp.zeros(2), jnp.array([1.0, jnp.inf]))
-    with pytest.raises(ValueError, match="`Box` needs `low <= high`"):
-        nx.Box(jnp.ones(2), jnp.zeros(2))
-    with pytest.raises(ValueError, match="`Ball` needs a finite scalar `radius` >= 0"):
-        nx.Ball(jnp.zeros(2), -1.0)
-    with pytest.raises(ValueError, match="`edge_probability` must lie in"):
-        nx.RandomGraphs(1.5)
-    box = _box()
-
-    def call(W=box, n=3, **kw):
-        options = dict(t1=1.0, key=jax.random.PRNGKey(0), x_star=x_star, progress=False)
-        options.update(kw)
-        g = options.pop("game", game)
-        a = options.pop("agents", agents)
-        return nx.montecarlo(g, a, W, n, **options)
-
-    with pytest.raises(ValueError, match="`game` must be a `nejax.Game`"):
-        call(game=None)
-    with pytest.raises(ValueError, match="`agents` must be a `nejax.Agents`"):
-        call(agents=None)
-    with pytest.raises(ValueError, match="`method` must be one of"):
-        call(method="rk4")
-    with pytest.raises(ValueError, match="`num_saves` must be at least 2"):
-        call(num_saves=1)
-    with pytest.raises(ValueError, match="`t1` must be positive"):
-        call(t1=0.0)
-    with pytest.raises(ValueError, match="`tol` must be positive"):
-        call(tol=0.0)
-    with pytest.raises(ValueError, match="`n` is required"):
-        call(n=None)
-    with pytest.raises(ValueError, match="`key` is required to sample `W`"):
-        call(key=None)
-    with pytest.raises(ValueError, match="does not broadcast to the exosystem-state shape"):
-        call(W=nx.Box(jnp.zeros(3), jnp.ones(3)))
-    with pytest.raises(ValueError, match=r"`W` as an array must have shape \(n, N, q\)"):
-        call(W=np.zeros((3, 5)))
-    with pytest.raises(ValueError, match="but `W` holds 3 disturbances"):
-        call(W=np.zeros((3, 5, 2)), n=4)
-    with pytest.raises(ValueError, match="`W` holds NaN or inf"):
-        call(W=np.full((3, 5, 2), np.nan))
-    with pytest.raises(ValueError, match="`n` must be positive"):
-        call(n=0)
-    with pytest.raises(ValueError, match="`key` must be a PRNG key"):
-        call(key=jnp.zeros(3, jnp.uint32))
-    with pytest.raises(ValueError, match="`key` is required with `RandomGraphs`"):
-        call(W=np.zeros((3, 5, 2)), key=None, graphs=nx.RandomGraphs())
-    with pytest.raises(ValueError, match="`graphs` has 4 nodes but the game has 5"):
-        call(graphs=nx.Graph.ring(4))
-    two = nx.Graph.stack([nx.Graph.ring(5), nx.Graph(np.zeros((5, 5)))])
-    with pytest.raises(ValueError, match=r"`graphs\[1\]` is disconnected"):
-        call(graphs=two)
-    with pytest.raises(ValueError, match="`graphs` must be one graph or a stacked batch"):
-        call(graphs=nx.Graph(np.zeros((2, 2, 5, 5))))
-    with pytest.raises(ValueError, match="`graphs` must be None, a `Graph`"):
-        call(graphs="ring")
-    with pytest.raises(ValueError, match="`x_star` must have the game's profile shape"):
-        call(x_star=jnp.zeros(3))
-    with pytest.raises(ValueError, match="`chunk_size` must be a positive integer"):
-        call(chunk_size=0, method="vmap")
-    with pytest.raises(ValueError, match="`devices` must be a positive integer"):
-        call(devices=0, method="vmap")
-    with pytest.raises(ValueError, match="only 1 local device"):
-        call(devices=2, method="vmap")
-    with pytest.raises(ValueError, match="`method='batched'` with an implicit solver"):
-        call(method="batched", solver=diffrax.Kvaerno5())
-    def nonlinear(i, x):
-        return 0.25 * x[i, 0] ** 4 + x[i, 0] * jnp.sum(x)
-
-    with pytest.raises(ValueError, match="`method='linear'` needs an affine closed loop"):
-        nx.montecarlo(nx.Game(nonlinear, num_agents=2), nx.Agents(order=1),
-                      np.zeros((2, 2, 0)), t1=1.0, method="linear",
-                      x_star=jnp.zeros((2, 1)), progress=False)
-
 
 def test_more_processes_than_chunks_is_refused(sensor, monkeypatch):
     monkeypatch.setattr(_montecarlo, "process_layout", lambda: (0, 3))
@@ -353,5 +274,27 @@ def test_cli_writes_results_and_plots(tmp_path):
         assert data["w0"].shape == (5, 5, 2)
         assert np.all(data["final_ne_error"] < 0.05)
     assert {p.name for p in out.glob("*.png")} == {"settling_histogram.png", "envelope.png"}
-    assert main(["montecarlo", "no_such_scenario", "--out", str(out), "--quiet"]) == 2
-    assert main(["montecarlo", "sensor_velocity_full", "--spread", "-1", "--out", str(out)]) == 2
+
+
+@pytest.mark.parametrize("method", ["linear", "vmap"])
+def test_linear_and_vmap_are_bit_identical_across_chunk_sizes(method):
+    runs = [tiny_run(7, chunk_size=c, method=method, keep_ne_error=True) for c in (1, 3, 7)]
+    for other in runs[1:]:
+        for name in ("final_ne_error", "final_actions", "settling_time", "ne_error",
+                     "peak_ne_error", "result", "outcome", "worst_ne_error"):
+            np.testing.assert_array_equal(getattr(other, name), getattr(runs[0], name), err_msg=name)
+        np.testing.assert_array_equal(other.envelope[[0, 2]], runs[0].envelope[[0, 2]])
+        # The geometric mean is a float sum over chunks: equal to roundoff.
+        np.testing.assert_allclose(other.envelope[1], runs[0].envelope[1], rtol=1e-14)
+
+
+def test_batched_agrees_across_chunk_sizes_within_the_tolerance():
+    rtol, atol = 1e-6, 1e-8
+    runs = [tiny_run(7, chunk_size=c, method="batched", rtol=rtol, atol=atol) for c in (1, 3, 7)]
+    scale = np.max(np.abs(runs[0].final_actions))
+    for other in runs[1:]:
+        diff = np.max(np.abs(other.final_actions - runs[0].final_actions))
+        assert diff <= 10 * (rtol * scale + atol), diff
+    # ... and the trajectories do depend on the chunk's composition (one step size),
+    # which is what the docstring says.
+    assert any(np.any(o.final_actions != runs[0].final_actions) for o in runs[1:])

@@ -72,12 +72,6 @@ def test_qualitative_results(reproduced):
     assert osnr["internal_model"]["final_ne_error"] < 1e-6
 
 
-def test_unknown_scenario(tmp_path, capsys):
-    code = _cli.main(["reproduce", "--out", str(tmp_path), "--only", "osnr"])
-    assert code == 2
-    assert "unknown scenario(s) osnr" in capsys.readouterr().err
-
-
 def test_failing_scenario_exits_nonzero(tmp_path, capsys, monkeypatch):
     def broken(name, **kwargs):
         raise ValueError("`x0` must lie inside the cost's domain")

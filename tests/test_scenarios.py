@@ -172,7 +172,7 @@ def test_tail_fluctuation():
             "`graph` is for partial information",
         ),
         (lambda: scenarios.sensor_network(x0=np.zeros((4, 2))), "`x0` must have shape"),
-        (lambda: scenarios.osnr(num_channels=1), "`num_channels` must be at least 2"),
+        (lambda: scenarios.osnr(num_channels=1), "`num_channels` must be an integer >= 2"),
         (lambda: scenarios.osnr(a=np.ones(3)), "`a` must have shape"),
         (lambda: scenarios.osnr(Gamma=np.zeros((3, 3))), "`Gamma` must have shape"),
         (lambda: scenarios.osnr(x0=0.3), "`x0` must lie inside the cost's domain"),

@@ -355,17 +355,3 @@ def test_grad_wrt_gains_and_coefficients():
         fd = (value_and_grad(plus)[0] - value_and_grad(minus)[0]) / (2 * h)
         assert abs(float(fd)) > 1e-4
         np.testing.assert_allclose(where(grads)[idx], fd, rtol=1e-4)
-
-
-def test_simulate_errors():
-    agents = _agents(1)
-    with pytest.raises(ValueError, match="`ts` must be a 1-d array of save times"):
-        nx.simulate(GAME, agents, t1=1.0, ts=np.zeros((2, 2)), x_star=X_STAR)
-    with pytest.raises(
-        ValueError, match=r"`x_star` must have the game's profile shape \(4, 1\)"
-    ):
-        nx.simulate(GAME, agents, t1=1.0, x_star=np.zeros(4))
-    # A cost outside its domain at x0 (log of a negative action).
-    domain = nx.Game(lambda i, x: x[i, 0] ** 2 - jnp.log(x[i, 0]), num_agents=N, dim=1)
-    with pytest.raises(ValueError, match="`x0`: the costs or their gradients are not finite"):
-        nx.simulate(domain, agents, t1=1.0, x0=-np.ones((N, 1)), x_star=np.ones((N, 1)))

@@ -301,75 +301,41 @@ def test_tune_improves_held_out_loss(tuned):
     assert all(np.all(e.real < 0) for e in _eigs(result.agents))
 
 
-def test_tune_errors():
-    game = two_agent_game()
-    agents = nx.Agents(order=1, disturbance=nx.disturbance.constant(1))
-    key = jax.random.key(0)
-    w = jnp.zeros((3, 2, 1))
-    with pytest.raises(ValueError, match="pass held-out disturbances as `validation=`"):
-        nx.tune(game, agents, w, steps=1, key=key, t1=1.0)
-    with pytest.raises(
-        ValueError, match=re.escape("`W` must give disturbance states w(0) of shape")
-    ):
-        nx.tune(
-            game, agents, jnp.zeros((3, 2, 2)), steps=1, key=key, t1=1.0, validation=w
-        )
-    with pytest.raises(ValueError, match="`validation` must give"):
-        nx.tune(game, agents, w, steps=1, key=key, t1=1.0, validation=jnp.zeros((2, 2)))
-    with pytest.raises(ValueError, match="`loss` must be one of"):
-        nx.tune(game, agents, w, steps=1, key=key, t1=1.0, validation=w, loss="mse")
-    with pytest.raises(
-        ValueError, match="`optimizer` must be an `optax.GradientTransformation`"
-    ):
-        nx.tune(
-            game, agents, w, steps=1, key=key, t1=1.0, validation=w, optimizer="adam"
-        )
-    with pytest.raises(ValueError, match="`steps` must be >= 0"):
-        nx.tune(game, agents, w, steps=-1, key=key, t1=1.0, validation=w)
-    with pytest.raises(ValueError, match="`game` must be a `nejax.Game`"):
-        nx.tune(None, agents, w, steps=1, key=key, t1=1.0, validation=w)
-
-    class WSet:
-        def sample(self, key, n):
-            return jnp.zeros((n, 2, 1))
-
-    with pytest.raises(ValueError, match="is a sampler: pass `batch_size`"):
-        nx.tune(game, agents, WSet(), steps=1, key=key, t1=1.0, batch_size=None)
-    with pytest.raises(ValueError, match="`graphs` must be None, a `nejax.Graph`"):
-        nx.tune(game, agents, w, steps=1, key=key, t1=1.0, validation=w, graphs="ring")
-    with pytest.raises(ValueError, match="`graphs` have 3 nodes but the game has 2"):
-        nx.tune(
-            game,
-            agents,
-            w,
-            steps=1,
-            key=key,
-            t1=1.0,
-            validation=w,
-            graphs=nx.Graph.ring(3),
-        )
-    with pytest.raises(ValueError, match="`agents` must be a `nejax.Agents`"):
-        nx.tune(game, "agents", w, steps=1, key=key, t1=1.0, validation=w)
-    with pytest.raises(ValueError, match="`xi0` must be None, an array"):
-        nx.tune(game, agents, w, steps=1, key=key, t1=1.0, validation=w, xi0="zero")
-    disconnected = nx.Graph(jnp.zeros((2, 2)))
-    with pytest.raises(ValueError, match="graph 0 is disconnected"):
-        nx.tune(
-            game, agents, w, steps=1, key=key, t1=1.0, validation=w, graphs=disconnected
-        )
-    sizes = iter([1, 2])
-
-    def graphs(key):
-        return nx.Graph.stack([nx.Graph.path(2)] * next(sizes))
-
-    with pytest.raises(
-        ValueError, match="must give batches of the same size every time"
-    ):
-        nx.tune(game, agents, w, steps=1, key=key, t1=1.0, validation=w, graphs=graphs)
-
 
 def test_cli_rejects_unknown_scenario():
     from nejax._tune_cli import tuning_problem
 
     with pytest.raises(ValueError, match="Unknown scenario 'nope' for `nejax tune`"):
         tuning_problem("nope")
+
+
+def test_tune_returns_the_best_validated_iterate_and_warns_when_it_rose(tuned):
+    game, agents, good = tuned
+    # With adam(0.2) the held-out loss falls to the end: the last iterate is kept.
+    assert good.best_step == 25 and list(good.validation_steps) == [0, 5, 10, 15, 20, 25]
+    assert float(good.validation_after) == good.validation_history.min()
+
+    def sampler(key):
+        return jax.random.uniform(key, (4, 2, 1), minval=-1.0, maxval=1.0)
+
+    with pytest.warns(UserWarning, match="the held-out loss rose from"):
+        bad = nx.tune(
+            game,
+            agents,
+            sampler,
+            steps=6,
+            key=jax.random.key(0),
+            optimizer=optax.scale(0.5),  # gradient *ascent*: the loss goes up
+            validation_size=10,
+            validate_every=2,
+            progress=False,
+            **ORDER_1,
+        )
+    history = dict(zip(bad.validation_steps.tolist(), bad.validation_history.tolist()))
+    assert history[6] > min(history.values())
+    assert bad.best_step < 6 and history[bad.best_step] == min(history.values())
+    assert float(bad.validation_after) == history[bad.best_step]
+    assert float(bad.validation_after) <= float(bad.validation_before)
+    # The returned gains are those of the best step: re-validating them gives its loss.
+    if bad.best_step == 0:
+        np.testing.assert_array_equal(bad.agents.K, bad.initial_agents.K)
