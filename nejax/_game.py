@@ -19,6 +19,7 @@ from ._custom_types import (
     Profile,
     Stacked,
 )
+from ._progress import announce_compilation
 
 
 class NashEquilibriumError(RuntimeError):
@@ -449,23 +450,27 @@ def nash_equilibrium(
             "`max_steps`.",
         )
 
-    x_star, res, res0, J = jax.device_get(_newton(game, x0, rtol, atol, max_steps))
+    x_star, res, inside, J, res0 = jax.device_get(_newton(game, x0, rtol, atol, max_steps))
     if not np.isfinite(res0):
         raise ValueError(
             "`x0`: a cost or the pseudo-gradient F is NaN or inf at the initial guess; "
             "start inside the cost's domain (pass `x0`)."
         )
+
     def found(x, res) -> bool:
         return bool(np.all(np.isfinite(x)) and np.isfinite(res) and res <= tol)
 
     tried = [f"Newton: {float(res):.3e}"]
     if not found(x_star, res):
-        x_star, res = jax.device_get(_trust_region(game, x0, rtol, atol, max_steps))
+        x_star, res, inside, J = jax.device_get(
+            _trust_region(game, x0, rtol, atol, max_steps)
+        )
         tried.append(f"trust-region dogleg: {float(res):.3e}")
-        J = None
     if not found(x_star, res):
         x_flow = _gradient_flow(game, x0, rtol, atol)
-        x_star, res, _, J = jax.device_get(_newton(game, x_flow, rtol, atol, max_steps))
+        x_star, res, inside, J, _ = jax.device_get(
+            _newton(game, x_flow, rtol, atol, max_steps)
+        )
         tried.append(f"pseudo-gradient flow + Newton: {float(res):.3e}")
     if not found(x_star, res):
         raise NashEquilibriumError(
@@ -474,9 +479,7 @@ def nash_equilibrium(
             "cost's domain), raise `max_steps`, or check that the game has an "
             "equilibrium (`nejax.certify` reports the monotonicity of F)."
         )
-    if J is None:
-        J = np.asarray(_jacobian(game, jnp.asarray(x_star)))
-    if not np.all(np.isfinite(np.asarray(_cost_values(game, jnp.asarray(x_star))))):
+    if not inside:
         raise NashEquilibriumError(
             "nash_equilibrium: F vanishes at a point where a cost is NaN or inf, outside "
             "the cost's domain; it is not an equilibrium. Start elsewhere (`x0`)."
@@ -496,42 +499,41 @@ def _jacobian_at(game: Game, x: Array) -> Array:
     return jax.jacfwd(lambda z: _flat_residual(game)(z, None))(game.to_flat(x))
 
 
-@eqx.filter_jit
-def _jacobian(game: Game, x: Array) -> Array:
-    return _jacobian_at(game, x)
-
-
 def _root_find(game: Game, solver, x0: Array, max_steps: int):
+    """`(root, ||F(root)||, costs finite at the root, Jacobian of F at the root)`."""
     residual = _flat_residual(game)
     sol = optx.root_find(
         residual, solver, game.to_flat(x0), max_steps=max_steps, throw=False
     )
-    value = sol.value
-    return game.to_profile(value), jnp.linalg.norm(residual(value, None))
+    x = game.to_profile(sol.value)
+    inside = jnp.all(jnp.isfinite(cost_values(game, x)))
+    return x, jnp.linalg.norm(residual(sol.value, None)), inside, _jacobian_at(game, x)
 
 
 @eqx.filter_jit
 def _newton(game: Game, x0: Array, rtol: float, atol: float, max_steps: int):
-    """The Newton root, its residual, the residual at `x0` (NaN when a cost is not
-    finite there: outside its domain) and the Jacobian at the root."""
-    x, res = _root_find(game, optx.Newton(rtol=rtol, atol=atol), x0, max_steps)
+    """The Newton root (see `_root_find`) and the residual at `x0`, NaN when a cost is
+    not finite there (outside its domain)."""
+    announce_compilation("Newton's method for the Nash equilibrium")
+    out = _root_find(game, optx.Newton(rtol=rtol, atol=atol), x0, max_steps)
     res0 = jnp.linalg.norm(_flat_residual(game)(game.to_flat(x0), None))
     res0 = jnp.where(jnp.all(jnp.isfinite(cost_values(game, x0))), res0, jnp.nan)
-    return x, res, res0, _jacobian_at(game, x)
+    return out + (res0,)
 
 
 @eqx.filter_jit
 def _trust_region(game: Game, x0: Array, rtol: float, atol: float, max_steps: int):
+    announce_compilation("a trust-region method for the Nash equilibrium (Newton stalled)")
     return _root_find(game, optx.Dogleg(rtol=rtol, atol=atol), x0, 4 * max_steps)
 
 
 @eqx.filter_jit
 def _solve_traced(game: Game, x0, rtol, atol, max_steps, tol):
-    x, res = _root_find(game, optx.Newton(rtol=rtol, atol=atol), x0, max_steps)
+    x, res, _, _ = _root_find(game, optx.Newton(rtol=rtol, atol=atol), x0, max_steps)
     return jax.lax.cond(
         jnp.all(jnp.isfinite(x)) & jnp.isfinite(res) & (res <= tol),
         lambda: (x, res),
-        lambda: _root_find(game, optx.Dogleg(rtol=rtol, atol=atol), x0, 4 * max_steps),
+        lambda: _root_find(game, optx.Dogleg(rtol=rtol, atol=atol), x0, 4 * max_steps)[:2],
     )
 
 
@@ -541,6 +543,7 @@ def _gradient_flow(game: Game, x0: Array, rtol: float, atol: float) -> Array:
     stopped)."""
     import diffrax
 
+    announce_compilation("the pseudo-gradient flow for the Nash equilibrium")
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(lambda t, x, args: -pseudo_gradient(game, x)),
         diffrax.Tsit5(),
@@ -554,9 +557,6 @@ def _gradient_flow(game: Game, x0: Array, rtol: float, atol: float) -> Array:
         throw=False,
     )
     return sol.ys[-1]
-
-
-_cost_values = eqx.filter_jit(lambda game, x: cost_values(game, x))
 
 
 def _check_second_order(game: Game, J: np.ndarray) -> None:

@@ -4,9 +4,10 @@ on every graph of a family), in fixed-size chunks, with per-trajectory status.""
 import dataclasses
 import os
 import time
-from typing import Optional, Union
+from typing import Any, Optional, Union
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,9 +17,10 @@ from ._agent import Agents
 from ._checkpoint import Checkpoint, Fingerprint, prepare_folder, versions
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, RealScalarLike
-from ._game import cost_values, equilibrium_or_given, Game
+from ._game import cost_values, equilibrium_or_given, Game, nash_equilibrium
 from ._graph import Graph, is_connected
 from ._montecarlo_result import MonteCarloResult
+from ._progress import Stopwatch
 from ._sets import Ball, Box, RandomGraphs, sample_w
 from ._sharding import gather_chunks, num_local_devices, owned_chunks, process_layout
 from ._strategies import (
@@ -56,6 +58,7 @@ def montecarlo(
     xi0: Optional[ArrayLike] = None,
     estimates0: Optional[ArrayLike] = None,
     x_star: Optional[ArrayLike] = None,
+    params: Any = None,
     devices: Optional[int] = None,
     keep_ne_error: bool = False,
     progress: bool = True,
@@ -116,7 +119,13 @@ def montecarlo(
       trajectories themselves).
     - `x0`, `v0`, `xi0`, `estimates0`: initial conditions shared by all trajectories
       (see `ClosedLoop.initial_state`).
-    - `x_star`: the Nash equilibrium (default `game.nash_equilibrium()`).
+    - `x_star`: the Nash equilibrium (default `game.nash_equilibrium()`); with
+      `params`, one per parameter set, shape `(P, *profile)`.
+    - `params`: a batch of game parameters, a pytree like `game.params` whose
+      leaves have a leading axis `P`: trajectory `i` plays the game with parameters
+      `params[i % P]` and its own Nash equilibrium (found for each set unless
+      `x_star` is given), like `graphs` for a stacked batch of graphs. One
+      compilation serves the whole sweep.
     - `devices`: local devices to shard each chunk over with `shard_map` (default
       all). With `jax.distributed.initialize`, chunks are shared between processes
       (chunk `c` on process `c % P`) and the results gathered on every process.
@@ -157,27 +166,76 @@ def montecarlo(
     checkpoint_dir = None if checkpoint is None else prepare_folder(checkpoint, "checkpoint")
 
     # Everything above is a host-side check; from here on, things are traced.
+    from tqdm.auto import tqdm
+
+    proc, nproc = process_layout()
+    show = progress and proc == 0
+    # The bar exists from here, so that its clock includes the Nash equilibrium and
+    # the compilation.
+    bar = tqdm(total=n, unit="traj", disable=not show, desc="montecarlo")
+    watch = Stopwatch("nejax.montecarlo", "a chunk", enabled=show, write=tqdm.write)
+    try:
+        with watch:
+            problem, rep_loop, chunk_size = _problem(
+                game, agents, graphs, mode, rep_graph, graph_key, params, x_star, x0,
+                v0, xi0, estimates0, n=n, chunk_size=chunk_size, num_devices=num_dev,
+                t1=t1, num_saves=num_saves, tol=tol, method=method, solver=solver,
+                rtol=rtol, atol=atol, max_steps=max_steps,
+                divergence_bound=divergence_bound, max_linear_size=max_linear_size,
+            )
+            bar.set_description(f"montecarlo ({problem.method})")
+            if explicit is None:
+                w_key = jnp.asarray(jax.random.fold_in(key_data, 0))
+                w_all = np.asarray(sample_w(W, w_key, n, w_shape))
+            else:
+                w_all = explicit
+            ckpt = None
+            if checkpoint_dir is not None:
+                run = dict(
+                    n=n, chunk_size=chunk_size, num_devices=num_dev,
+                    keep_ne_error=keep_ne_error,
+                )
+                ckpt = Checkpoint(
+                    checkpoint_dir,
+                    _fingerprint(rep_loop, problem, w_all, run),
+                    _chunk_layout(problem, chunk_size, keep_ne_error),
+                    description=dict(run, method=problem.method, t1=t1, num_saves=num_saves),
+                )
+            chunks = _run_chunks(problem, w_all, n, chunk_size, keep_ne_error, ckpt, bar)
+    finally:
+        bar.close()
+    return _assemble(
+        problem, chunks, n, chunk_size, w_all, graphs, graph_key, time.perf_counter() - start
+    )
+
+
+def _problem(
+    game, agents, graphs, mode, rep_graph, graph_key, params, x_star, x0, v0, xi0,
+    estimates0, *, n, chunk_size, num_devices, t1, num_saves, tol, method, solver,
+    rtol, atol, max_steps, divergence_bound, max_linear_size,
+) -> tuple[Problem, ClosedLoop, int]:
+    """The `Problem` of a run (Nash equilibria found, strategy chosen) and its chunk
+    size."""
     rep_loop = ClosedLoop(game, agents, rep_graph)
     template = rep_loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0)
     dtype = template.actions.dtype
-    x_star = equilibrium_or_given(game, x_star, dtype)
+    param_batch, x_stars = _parameter_sweep(game, params, x_star, dtype)
+    x_star = game.to_profile(x_stars[0])
     state_size = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(template))
     method = resolve_method(method, rep_loop, template, solver, state_size, max_linear_size)
-
     if chunk_size is None:
         largest = 16384 if method == "linear" else 4096
         chunk_size = -(-n // -(-n // largest))  # equal chunks of at most `largest`
     # A whole number of trajectories per device, and at least two: XLA compiles a batch
     # of one to a different program, whose roundoff differs in the last digits.
-    chunk_size = max(2, -(-chunk_size // num_dev)) * num_dev
+    chunk_size = max(2, -(-chunk_size // num_devices)) * num_devices
     num_chunks = -(-n // chunk_size)
-    proc, nproc = process_layout()
+    _, nproc = process_layout()
     if num_chunks < nproc:
         raise ValueError(
             f"{nproc} processes but only {num_chunks} chunk(s); lower `chunk_size` to at "
             f"most {max(1, n // nproc)}."
         )
-
     problem = Problem(
         game=game,
         agents=agents,
@@ -185,74 +243,44 @@ def montecarlo(
         graph_mode=mode,
         edge_probability=graphs.edge_probability if mode == "random" else 0.0,
         graph_key=None if graph_key is None else jnp.asarray(graph_key),
+        param_batch=param_batch,
         template=template,
-        x_star=game.to_flat(x_star),
-        ts=jnp.linspace(0.0, t1, num_saves, dtype=dtype),
-        tol=jnp.asarray(tol, dtype),
+        x_stars=x_stars,
+        ts=check.to_device(np.linspace(0.0, t1, num_saves), dtype),
+        tol=check.to_device(tol, dtype),
         method=method,
         solver=solver,
-        rtol=rtol,
-        atol=atol,
+        rtol=check.to_device(rtol, dtype),
+        atol=check.to_device(atol, dtype),
         max_steps=max_steps,
-        num_devices=num_dev,
+        num_devices=num_devices,
         divergence_bound=None
         if divergence_bound is None
-        else jnp.asarray(divergence_bound, dtype),
+        else check.to_device(divergence_bound, dtype),
         check_domain=method != "linear" or has_domain(game, x_star, template),
     )
-    if explicit is None:
-        w_key = jnp.asarray(jax.random.fold_in(key_data, 0))
-        w_all = np.asarray(sample_w(W, w_key, n, w_shape))
-    else:
-        w_all = explicit
+    return problem, rep_loop, chunk_size
 
-    ckpt = None
-    if checkpoint_dir is not None:
-        run = dict(n=n, chunk_size=chunk_size, num_devices=num_dev, keep_ne_error=keep_ne_error)
-        ckpt = Checkpoint(
-            checkpoint_dir,
-            _fingerprint(rep_loop, problem, w_all, run),
-            _chunk_layout(problem, chunk_size, keep_ne_error),
-            description=dict(run, method=method, t1=t1, num_saves=num_saves),
-        )
 
+def _run_chunks(problem, w_all, n, chunk_size, keep_ne_error, ckpt, bar) -> dict:
+    """This process's chunks (from the checkpoint or computed), then every process's."""
+    num_chunks = -(-n // chunk_size)
     maps = None
-    if method == "linear" and mode in ("none", "fixed"):
+    if problem.method == "linear" and not problem.varying:
         maps = fixed_graph_linear_maps(problem)
     local: dict[int, dict[str, np.ndarray]] = {}
-    from tqdm.auto import tqdm
-
-    bar = tqdm(
-        total=n,
-        unit="traj",
-        disable=not progress or proc != 0,
-        desc=f"montecarlo ({method})",
-    )
-    try:
-        for c in owned_chunks(num_chunks):
-            lo, hi = c * chunk_size, min(n, (c + 1) * chunk_size)
-            loaded = ckpt.load(c) if ckpt is not None else None
-            if loaded is None:
-                loaded = _chunk(problem, w_all, lo, hi, chunk_size, maps)
-                if not keep_ne_error:
-                    del loaded["ne_error"]
-                if ckpt is not None:
-                    ckpt.save(c, loaded)
-            local[c] = loaded
-            bar.update(hi - lo)
-    finally:
-        bar.close()
-    chunks = gather_chunks(local, num_chunks)
-    return _assemble(
-        problem,
-        chunks,
-        n,
-        chunk_size,
-        w_all,
-        graphs,
-        graph_key,
-        time.perf_counter() - start,
-    )
+    for c in owned_chunks(num_chunks):
+        lo, hi = c * chunk_size, min(n, (c + 1) * chunk_size)
+        loaded = ckpt.load(c) if ckpt is not None else None
+        if loaded is None:
+            loaded = _chunk(problem, w_all, lo, hi, chunk_size, maps)
+            if not keep_ne_error:
+                del loaded["ne_error"]
+            if ckpt is not None:
+                ckpt.save(c, loaded)
+        local[c] = loaded
+        bar.update(hi - lo)
+    return gather_chunks(local, num_chunks)
 
 
 def _disturbances(W, n, key, w_shape) -> tuple[Optional[np.ndarray], int]:
@@ -302,6 +330,54 @@ def _disturbances(W, n, key, w_shape) -> tuple[Optional[np.ndarray], int]:
     if key is not None:
         check.prng_key("key", key)
     return explicit, explicit.shape[0]
+
+
+def _parameter_sweep(game: Game, params, x_star, dtype):
+    """`(params batch or None, Nash equilibria (P, n))` for `montecarlo(params=...)`."""
+    if params is None:
+        return None, game.to_flat(equilibrium_or_given(game, x_star, dtype))[None]
+    if game.params is None:
+        raise ValueError(
+            "`params` is a batch of game parameters, but the game takes none; build it "
+            "with `nejax.Game(cost, ..., params=...)` and a cost `cost(i, x, params)`."
+        )
+    leaves = jax.tree_util.tree_leaves(params)
+    want = jax.tree_util.tree_structure(game.params)
+    if jax.tree_util.tree_structure(params) != want or not leaves:
+        raise ValueError(
+            f"`params` must have the structure of `game.params` ({want}) with a leading "
+            "batch axis on every leaf."
+        )
+    host = jax.tree_util.tree_map(lambda a: check.finite_array("params", a), params)
+    sizes = {a.shape[0] if a.ndim else None for a in jax.tree_util.tree_leaves(host)}
+    shapes_ok = all(
+        a.ndim == b.ndim + 1 and a.shape[1:] == b.shape
+        for a, b in zip(jax.tree_util.tree_leaves(host), jax.tree_util.tree_leaves(game.params))
+    )
+    if len(sizes) != 1 or None in sizes or not shapes_ok:
+        raise ValueError(
+            "`params`: every leaf needs a leading batch axis of one common size P on top "
+            "of the shape of the matching leaf of `game.params`."
+        )
+    count = sizes.pop()
+    like = jax.tree_util.tree_map(lambda a, b: check.to_device(a, b.dtype), host, game.params)
+
+    def game_with(k):
+        one = jax.tree_util.tree_map(lambda a: a[k], like)
+        return eqx.tree_at(lambda g: g.params, game, one)
+
+    games = [game_with(k) for k in range(count)]
+    if x_star is None:
+        stars = [game.to_flat(nash_equilibrium(g)) for g in games]
+    else:
+        given = check.finite_array("x_star", x_star)
+        if given.shape != (count,) + game.profile_shape:
+            raise ValueError(
+                f"`x_star` with `params` must hold one equilibrium per parameter set, "
+                f"shape {(count,) + game.profile_shape}, got {given.shape}."
+            )
+        stars = [game.to_flat(jnp.asarray(x, dtype)) for x in given]
+    return like, jnp.stack(stars).astype(dtype)
 
 
 def _graph_family(graphs, game: Game, key_data):
@@ -389,7 +465,7 @@ def _fingerprint(loop: ClosedLoop, problem: Problem, w_all, run: dict) -> str:
     fp = Fingerprint()
     template = problem.template
     fp.add_jaxpr("vector_field", jax.make_jaxpr(lambda y: loop.vector_field(0.0, y))(template))
-    x = problem.game.to_profile(problem.x_star)
+    x = problem.game.to_profile(problem.x_stars[0])
     fp.add_jaxpr("costs", jax.make_jaxpr(lambda x: cost_values(problem.game, x))(x))
     leaves = jax.tree_util.tree_leaves_with_path(problem)
     for path, leaf in leaves:

@@ -9,6 +9,8 @@ from typing import Any, Optional
 
 import numpy as np
 
+from ._progress import Stopwatch
+
 
 FIGURE_TITLES = {
     "sensor_velocity_full": "Velocity-actuated robots, full information (AgentFullInfo vs GradDyn)",
@@ -136,22 +138,24 @@ def run_reproduce(args: argparse.Namespace) -> int:
         print(f"[{k}/{len(names)}] {name}", flush=True)
         t_start = time.perf_counter()
         try:
-            scenario = get(name)
-            solutions, runs = {}, {}
-            for scheme in scenario.schemes:
-                t = time.perf_counter()
-                sol = scenario.simulate(scheme)
-                runs[scheme] = _record(sol, scenario.t1)
-                solutions[scheme] = sol
-                r = runs[scheme]
-                print(
-                    f"    {scheme:<17} {r['status']:<12} final NE error "
-                    f"{r['final_ne_error']:.2e}  tail fluctuation "
-                    f"{r['tail_fluctuation']:.2e}  ({time.perf_counter() - t:.1f} s)",
-                    flush=True,
-                )
-                if r["status"] != "successful":
-                    failures.append(f"{name}/{scheme}: solver status {r['status']}")
+            watch = Stopwatch("    " + name, "the closed loop", stream=sys.stdout)
+            with watch:
+                scenario = get(name)
+                solutions, runs = {}, {}
+                for scheme in scenario.schemes:
+                    t = time.perf_counter()
+                    sol = scenario.simulate(scheme)
+                    runs[scheme] = _record(sol, scenario.t1)
+                    solutions[scheme] = sol
+                    r = runs[scheme]
+                    print(
+                        f"    {scheme:<17} {r['status']:<12} final NE error "
+                        f"{r['final_ne_error']:.2e}  tail fluctuation "
+                        f"{r['tail_fluctuation']:.2e}  ({time.perf_counter() - t:.1f} s)",
+                        flush=True,
+                    )
+                    if r["status"] != "successful":
+                        failures.append(f"{name}/{scheme}: solver status {r['status']}")
             graph = None
             if scenario.graph is not None:
                 graph = {
@@ -178,10 +182,17 @@ def run_reproduce(args: argparse.Namespace) -> int:
                         s: float(np.max(np.sum(np.asarray(sol.estimates), axis=(2, 3))))
                         for s, sol in solutions.items()
                     }
+            seconds = time.perf_counter() - t_start
             report[name] = dict(
-                checks=checks, files=files, seconds=time.perf_counter() - t_start, **extra
+                checks=checks, files=files, seconds=seconds, compile_seconds=watch.compile_s,
+                **extra,
             )
             print(f"    figures: {', '.join(files)}", flush=True)
+            print(
+                f"    {name}: {seconds:.1f} s in all ({watch.compile_s:.1f} s compiling, "
+                f"{watch.run_s:.1f} s simulating, {seconds - watch.total_s:.1f} s figures)",
+                flush=True,
+            )
         except Exception as error:  # noqa: BLE001 - reported, then the exit code says so
             failures.append(f"{name}: {type(error).__name__}: {error}")
             print(f"    FAILED: {type(error).__name__}: {error}", file=sys.stderr, flush=True)

@@ -41,6 +41,14 @@ SENSOR_EDGES = ((0, 1), (1, 2), (2, 3), (3, 4), (4, 0), (0, 2), (1, 3))
 # closest to the paper's 2.6158 among seeds 0..199 at edge probabilities 0.2..0.35.
 OSNR_GRAPH_SEED = 30
 OSNR_EDGE_PROBABILITY = 0.35
+# The edges of that graph (0-based), kept so that the scenario does not change with
+# JAX's random-number implementation and costs no compilation; `tests/test_scenarios.py`
+# checks that `Graph.random` still draws exactly this graph.
+OSNR_GRAPH_EDGES = (
+    (0, 1), (0, 3), (0, 4), (0, 7), (0, 8), (1, 3), (1, 4), (1, 5), (1, 6), (1, 7),
+    (1, 9), (2, 4), (2, 6), (2, 7), (2, 8), (2, 9), (3, 4), (3, 5), (3, 7), (3, 8),
+    (4, 8), (5, 8), (5, 9), (6, 8), (6, 9),
+)
 
 
 class Scenario(eqx.Module):
@@ -149,38 +157,26 @@ def _information(information: str) -> bool:
     return information == "partial"
 
 
-def _key(x) -> Any:
-    """A hashable copy of an array-like (nested tuples of floats)."""
-    a = np.asarray(x, float)
-    return float(a) if a.ndim == 0 else tuple(_key(row) for row in a)
-
-
 def _tolist(x) -> Any:
     return np.asarray(x).tolist()
 
 
-def _initial_observer(agents: Agents, top: Array) -> Array:
+def _initial_observer(agents: Agents, top: np.ndarray) -> np.ndarray:
     """$\\xi(0) = -K v^{r-1}(0)$: every agent starts with a zero disturbance estimate."""
-    return -jnp.einsum("nqm,nm->nq", agents.K, top)
+    return -np.einsum("nqm,nm->nq", np.asarray(agents.K), top)
 
 
-def sensor_cost(references: ArrayLike):
-    """The sensor-network cost $J_i(x) = x_i^T x_i + x_i^T r_i + \\sum_j \\|x_i - x_j\\|^2$,
-    vectorised: `cost(i, x)` with `x` of shape `(N, 2)`.
-
-    Equal `references` give the same function object, so their `Game`s compare equal
-    and share compilations."""
-    return _sensor_cost(_key(references))
+def _device(x) -> Array:
+    return check.to_device(x, jnp.result_type(float))
 
 
-@functools.lru_cache(maxsize=32)
-def _sensor_cost(references: tuple):
-    r = jnp.asarray(references, jnp.result_type(float))
-
-    def cost(i, x):
-        return x[i] @ x[i] + x[i] @ r[i] + jnp.sum((x[i][None, :] - x) ** 2)
-
-    return cost
+def sensor_cost(i, x, params):
+    """The sensor-network cost $J_i(x) = x_i^T x_i + x_i^T r_i + \\sum_j \\|x_i -
+    x_j\\|^2$, vectorised: `x` of shape `(N, 2)`, `params = {"references": r}` with
+    `r` of shape `(N, 2)`. Use it as `Game(sensor_cost, num_agents=N, dim=2,
+    params={"references": r})`: other references reuse the same compilation."""
+    r = params["references"]
+    return x[i] @ x[i] + x[i] @ r[i] + jnp.sum((x[i][None, :] - x) ** 2)
 
 
 def sensor_network(
@@ -237,7 +233,7 @@ def sensor_network(
     d = np.asarray(disturbance, float)
     if d.shape != (2,):
         raise ValueError(f"`disturbance` must be a pair (d_x, d_y), got shape {d.shape}.")
-    game = Game(sensor_cost(r), num_agents=n_agents, dim=2)
+    game = Game(sensor_cost, num_agents=n_agents, dim=2, params={"references": r})
     if partial and graph is None:
         a = np.zeros((n_agents, n_agents))
         if n_agents != 5:
@@ -253,23 +249,24 @@ def sensor_network(
             raise ValueError(
                 "`graph` is for partial information; pass `information='partial'`."
             )
-    x0 = jnp.asarray(r / 2 if x0 is None else x0, float)
+    x0 = check.finite_array("x0", r / 2 if x0 is None else x0)
     if x0.shape != (n_agents, 2):
         raise ValueError(f"`x0` must have shape ({n_agents}, 2), got {x0.shape}.")
     exo = constant(2)
     extra = {"b": float(b)} if order == 2 else {}
     im = Agents(order=order, disturbance=exo, observer_poles=list(observer_poles), **extra)
     # The baseline reuses K (unused without internal model) instead of placing poles.
-    gp = Agents(order=order, disturbance=exo, K=im.K[0], internal_model=False, **extra)
+    K = np.asarray(im.K)[0]
+    gp = Agents(order=order, disturbance=exo, K=K, internal_model=False, **extra)
     agents = {"disturbance_free": gp, "gradient_play": gp, "internal_model": im}
     im = im.broadcast(n_agents)
     # Order 2 starts at rest, so v^{r-1}(0) = 0; order 1's top state is x itself.
-    top = x0 if order == 1 else jnp.zeros_like(x0)
+    top = x0 if order == 1 else np.zeros_like(x0)
     xi0 = _initial_observer(im, top)
-    w0 = jnp.tile(jnp.asarray(d), (n_agents, 1))
+    w0 = np.tile(d, (n_agents, 1))
     if t1 is None:
         t1 = 120.0 if partial else (10.0 if order == 1 else 15.0)
-    x_star = nash_equilibrium(game)
+    x_star = nash_equilibrium(game, x0)
     kind = "velocity" if order == 1 else "force"
     params = {
         "cost": "J_i(x) = x_i^T x_i + x_i^T r_i + sum_j ||x_i - x_j||^2",
@@ -282,7 +279,7 @@ def sensor_network(
         "D": _tolist(exo.D),
         "w0": _tolist(w0),
         "observer_poles": [float(p) for p in observer_poles],
-        "K": _tolist(im.K[0]),
+        "K": _tolist(K),
         "b": float(b) if order == 2 else None,
         "graph": None if graph is None else _tolist(graph.adjacency),
         "x0": _tolist(x0),
@@ -300,10 +297,10 @@ def sensor_network(
         game=game,
         agents=agents,
         graph=graph,
-        x0=x0,
-        xi0=xi0,
-        estimates0=jnp.tile(x0[None], (n_agents, 1, 1)) if partial else None,
-        w0=w0,
+        x0=_device(x0),
+        xi0=_device(xi0),
+        estimates0=_device(np.tile(x0[None], (n_agents, 1, 1))) if partial else None,
+        w0=_device(w0),
         x_star=x_star,
         t1=float(t1),
         num_saves=int(num_saves),
@@ -315,35 +312,28 @@ def sensor_network(
     )
 
 
-def osnr_cost(a, b, c, n0, Gamma, P0):
+def osnr_cost(i, x, params):
     """The OSNR cost $J_i(x) = a_i x_i + 1/(P^0 - \\sum_j x_j) - b_i \\ln(1 + c_i x_i /
-    (n_i^0 + \\sum_{j \\neq i} \\Gamma_{ij} x_j))$, vectorised on `x` of shape `(N, 1)`.
+    (n_i^0 + \\sum_{j \\neq i} \\Gamma_{ij} x_j))$, vectorised on `x` of shape `(N, 1)`,
+    with `params` a dict of `a`, `b`, `c`, `n0` (shape `(N,)`), `Gamma` (`(N, N)`, zero
+    diagonal) and `P0` (a scalar).
 
     Outside its domain ($\\sum_j x_j < P^0$ and a positive log argument) the cost and its
     gradient are NaN: `nejax.simulate` reports `"left_domain"` when the actions leave
-    it, and a NaN gradient at an agent's estimates makes the solve fail. Equal parameters give the same function
-    object (shared compilations).
+    it, and a NaN gradient at an agent's estimates makes the solve fail. Other
+    parameter values (a sweep over the prices $a_i$, say) reuse one compilation.
     """
-    return _osnr_cost(*(_key(v) for v in (a, b, c, n0, Gamma)), float(P0))
-
-
-@functools.lru_cache(maxsize=32)
-def _osnr_cost(a, b, c, n0, Gamma, P0):
-    a, b, c, n0, Gamma = (jnp.asarray(v, jnp.result_type(float)) for v in (a, b, c, n0, Gamma))
-
-    def cost(i, x):
-        x = x[:, 0]
-        slack = P0 - jnp.sum(x)
-        arg = 1.0 + c[i] * x[i] / (n0[i] + Gamma[i] @ x)
-        inside = (slack > 0) & (arg > 0)
-        # Safe `where`s keep the gradient finite inside the domain; the NaN factor
-        # makes both the cost and its gradient NaN outside it (never a silent zero).
-        value = a[i] * x[i] + 1.0 / jnp.where(inside, slack, 1.0) - b[i] * jnp.log(
-            jnp.where(inside, arg, 1.0)
-        )
-        return value * jnp.where(inside, 1.0, jnp.nan)
-
-    return cost
+    p = params
+    x = x[:, 0]
+    slack = p["P0"] - jnp.sum(x)
+    arg = 1.0 + p["c"][i] * x[i] / (p["n0"][i] + p["Gamma"][i] @ x)
+    inside = (slack > 0) & (arg > 0)
+    # Safe `where`s keep the gradient finite inside the domain; the NaN factor makes
+    # both the cost and its gradient NaN outside it (never a silent zero).
+    value = p["a"][i] * x[i] + 1.0 / jnp.where(inside, slack, 1.0) - p["b"][i] * jnp.log(
+        jnp.where(inside, arg, 1.0)
+    )
+    return value * jnp.where(inside, 1.0, jnp.nan)
 
 
 def osnr_ratio(x: ArrayLike, n0: ArrayLike, Gamma: ArrayLike) -> Array:
@@ -450,15 +440,16 @@ def osnr(
             f"`x0` must lie inside the cost's domain: positive powers with total "
             f"{x0.sum():.4g} < P0 = {P0}; lower the initial powers."
         )
-    game = Game(osnr_cost(a, b, c, n0, Gamma, P0), num_agents=n, dim=1)
-    x0 = jnp.asarray(x0[:, None])
+    params = dict(a=a, b=b, c=c, n0=n0, Gamma=Gamma, P0=P0)
+    game = Game(osnr_cost, num_agents=n, dim=1, params=params)
+    x0 = x0[:, None]
     exos = [bias_and_tones([float(o)]) for o in omegas]
     im = Agents(order=1, disturbance=exos, observer_poles=[list(observer_poles)] * n)
-    gp = Agents(order=1, disturbance=exos, K=list(im.K), internal_model=False)
+    gp = Agents(order=1, disturbance=exos, K=list(np.asarray(im.K)), internal_model=False)
     agents = {"gradient_play": gp, "internal_model": im}
     im = agents["internal_model"]
     xi0 = _initial_observer(im, x0)
-    w0 = jnp.asarray(np.stack([[P0, 0.0, P0 * mi] for mi in m]))
+    w0 = np.stack([[P0, 0.0, P0 * mi] for mi in m])
     if partial and graph is None:
         graph = osnr_graph(n, seed=graph_seed, edge_probability=edge_probability)
     if not partial and graph is not None:
@@ -485,7 +476,7 @@ def osnr(
         "D": [_tolist(e.D) for e in exos],
         "w0": _tolist(w0),
         "observer_poles": [float(p) for p in observer_poles],
-        "K": _tolist(im.K[:, :, 0]),
+        "K": _tolist(np.asarray(im.K)[:, :, 0]),
         "information": information,
         "graph": None if graph is None else _tolist(graph.adjacency),
         "graph_seed": int(graph_seed) if partial else None,
@@ -505,10 +496,10 @@ def osnr(
         game=game,
         agents=agents,
         graph=graph,
-        x0=x0,
-        xi0=xi0,
-        estimates0=jnp.tile(x0[None], (n, 1, 1)) if partial else None,
-        w0=w0,
+        x0=_device(x0),
+        xi0=_device(xi0),
+        estimates0=_device(np.tile(x0[None], (n, 1, 1))) if partial else None,
+        w0=_device(w0),
         x_star=x_star,
         t1=float(t1),
         num_saves=int(num_saves),
@@ -530,12 +521,23 @@ def osnr_graph(
     `Graph.random(num_channels, key=jax.random.PRNGKey(seed), edge_probability=...)`
     ($\\lambda_2 = 2.6136$ for the defaults; the paper's graph had 2.6158).
 
-    Drawn under one `jit` (op by op it compiles dozens of small kernels), then rebuilt
-    from the concrete adjacency for its sparse edge list.
+    The default graph is stored (`OSNR_GRAPH_EDGES`); others are drawn under one
+    `jit` (op by op it compiles dozens of small kernels), then rebuilt from the
+    concrete adjacency for its sparse edge list.
     """
     n, p = int(num_channels), float(edge_probability)
-    draw = jax.jit(lambda key: Graph.random(n, key=key, edge_probability=p).adjacency)
-    return Graph(np.asarray(draw(jax.random.PRNGKey(int(seed)))))
+    if (n, int(seed), p) == (10, OSNR_GRAPH_SEED, OSNR_EDGE_PROBABILITY):
+        a = np.zeros((n, n))
+        for i, j in OSNR_GRAPH_EDGES:
+            a[i, j] = a[j, i] = 1.0
+        return Graph(a)
+    key = jax.random.PRNGKey(int(seed))
+    return Graph(np.asarray(_random_adjacency(key, n, p)))
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _random_adjacency(key, n: int, p: float):
+    return Graph.random(n, key=key, edge_probability=p).adjacency
 
 
 def get(name: str, **overrides) -> Scenario:

@@ -11,9 +11,16 @@ import numpy as np
 from . import _validate as check
 from ._agent import Agents
 from ._closed_loop import ClosedLoop, LoopState
-from ._custom_types import ArrayLike, RealScalarLike
-from ._game import cost_values, equilibrium_or_given, Game, pseudo_gradient
+from ._custom_types import Array, ArrayLike, RealScalarLike
+from ._game import (
+    cost_values,
+    equilibrium_or_given,
+    Game,
+    nash_equilibrium,
+    pseudo_gradient,
+)
 from ._graph import Graph
+from ._progress import announce_compilation, compile_in_background, Stopwatch
 from ._solution import (
     OUTCOME_DIVERGED,
     OUTCOME_LEFT_DOMAIN,
@@ -47,6 +54,7 @@ def simulate(
     adjoint: Optional[diffrax.AbstractAdjoint] = None,
     throw: bool = True,
     divergence_bound: Optional[float] = 1e6,
+    progress: bool = False,
 ) -> Solution:
     """Simulate the closed loop of `game` and `agents` from $t_0$ to $t_1$.
 
@@ -68,8 +76,9 @@ def simulate(
     - `x_star`: the Nash equilibrium for `ne_error` (default: `game.nash_equilibrium()`).
     - `adjoint`: diffrax adjoint for gradients (default
       `diffrax.RecursiveCheckpointAdjoint()`: exact gradients of the discretised solve).
-    - `throw`: raise on solver failure; `False` reports it in `Solution.result`, which
-      is what a `vmap`-ped batch wants.
+    - `throw`: raise on solver failure (a `RuntimeError` naming the status; inside
+      `jit`/`vmap`, diffrax's runtime error); `False` reports it in `Solution.result`,
+      which is what a `vmap`-ped batch wants.
     - `divergence_bound`: the solve stops early, with `Solution.status` `"diverged"`,
       once a state exceeds `divergence_bound * (1 + max|y(0)| + max|x*|)` in absolute
       value or turns non-finite; it also stops, with status `"left_domain"`, once a
@@ -77,6 +86,8 @@ def simulate(
       `jnp.where(P0 - jnp.sum(x) > 0, J, jnp.nan)`). Saves after the stop are `inf`,
       and in a `vmap`-ped batch only that element is marked. `None` turns both checks
       off. Neither raises, whatever `throw` says.
+    - `progress`: say when the closed loop is being compiled (a first call; later
+      calls with the same structure reuse it) and report compile and run times.
 
     **Returns:** a `Solution`. Compiled once per game, agents structure, graph
     structure and solver; `jax.jit`, `jax.vmap` (over `w0`, `x0`, graphs) and
@@ -96,60 +107,67 @@ def simulate(
     if dt0 is not None and not is_traced(dt0):
         dt0 = check.positive("dt0", dt0)
     throw = check.boolean("throw", throw)
+    progress = check.boolean("progress", progress)
     divergence_bound = check.optional_positive("divergence_bound", divergence_bound)
     y0 = loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0, w0=w0)
     dtype = y0.actions.dtype
     if x_star is not None:
-        x_star = equilibrium_or_given(game, x_star, dtype)  # checked before any compile
-    _check_costs_at(game, game.to_profile(game.padded_to_flat(y0.actions)))
-    x_star = equilibrium_or_given(game, x_star, dtype)
-    t0 = jnp.asarray(t0, dtype)
-    t1 = jnp.asarray(t1, dtype)
+        x_star = equilibrium_or_given(game, x_star, dtype)
     if ts is None:
-        ts = jnp.linspace(0.0, 1.0, num_saves, dtype=dtype)
-        relative = True
+        ts, relative = np.linspace(0.0, 1.0, num_saves), True
     else:
-        ts = jnp.asarray(ts, dtype)
-        if ts.ndim != 1:
-            raise ValueError(f"`ts` must be a 1-d array of save times, got {ts.shape}.")
         relative = False
-    return _solve(
-        loop,
-        y0,
-        t0,
-        t1,
-        ts,
-        x_star,
-        dt0,
-        jnp.asarray(rtol, dtype),
-        jnp.asarray(atol, dtype),
+    t0, t1, ts = (check.to_device(v, dtype) for v in (t0, t1, ts))
+    rtol, atol = check.to_device(rtol, dtype), check.to_device(atol, dtype)
+    solve_args = (loop, y0, t0, t1, ts)
+    traced = is_traced((loop, y0, t0, t1, ts, x_star, dt0))
+    solve_options = dict(
         solver=solver,
         max_steps=max_steps,
         adjoint=adjoint,
-        throw=throw,
+        # Outside jit a failure is raised here, on the host: a program without
+        # diffrax's runtime-error callback can be kept in the compilation cache.
+        throw=throw and traced,
         relative=relative,
         check_span=span_traced,
         divergence_bound=divergence_bound,
     )
-
-
-@eqx.filter_jit
-def _costs_and_gradient(game: Game, x):
-    return cost_values(game, x), pseudo_gradient(game, x)
-
-
-def _check_costs_at(game: Game, x) -> None:
-    """Raise if a cost or its gradient is not finite at the concrete initial actions."""
-    if isinstance(x, jax.core.Tracer):
-        return
-    values, grads = (np.asarray(a) for a in _costs_and_gradient(game, x))
-    if not (np.all(np.isfinite(values)) and np.all(np.isfinite(grads))):
-        bad = np.nonzero(~np.isfinite(values))[0].tolist()
-        raise ValueError(
-            f"`x0`: the costs or their gradients are not finite at the initial actions "
-            f"(cost values {values}; agents {bad} non-finite); start inside the "
-            "cost's domain."
+    with Stopwatch("nejax.simulate", "the closed loop", enabled=progress) as watch:
+        if x_star is None:
+            # Newton starts from the initial actions, which checks the costs there.
+            # Meanwhile the closed loop compiles in the background (XLA releases the
+            # GIL), for an x* of the same shape.
+            background = None
+            if not traced:
+                dummy = check.to_device(np.zeros(game.profile_shape), dtype)
+                background = compile_in_background(
+                    _solve, *solve_args, dummy, dt0, rtol, atol, **solve_options
+                )
+            x_star = nash_equilibrium(game, _initial_actions(game, y0))
+            if background is not None:
+                background.join()
+            solution, _ = _solve(*solve_args, x_star, dt0, rtol, atol, **solve_options)
+        else:
+            solution, x0_ok = _solve(*solve_args, x_star, dt0, rtol, atol, **solve_options)
+            if not traced and not bool(x0_ok):
+                raise ValueError(
+                    "`x0`: the costs or their gradients are not finite at the initial "
+                    "actions; start inside the cost's domain."
+                )
+        if progress:
+            jax.block_until_ready(solution)
+    if throw and not traced and not bool(solution.succeeded):
+        raise RuntimeError(
+            f"simulate: the solve failed ({solution.status}); raise `max_steps`, loosen "
+            "`rtol`/`atol`, or pass `throw=False` to get the `Solution` with its status."
         )
+    if progress and not watch.announced:
+        watch.say(f"ran in {watch.run_s:.2f} s (compiled already)")
+    return solution
+
+
+def _initial_actions(game: Game, y0: LoopState):
+    return game.to_profile(game.padded_to_flat(y0.actions))
 
 
 @eqx.filter_jit
@@ -171,7 +189,10 @@ def _solve(
     relative,
     check_span,
     divergence_bound,
-) -> Solution:
+) -> tuple[Solution, Array]:
+    """The solution, and whether the costs and their gradients are finite at the
+    initial actions."""
+    announce_compilation()
     if check_span:
         t1 = eqx.error_if(
             t1,
@@ -218,9 +239,14 @@ def _solve(
         domain_hit, diverged_hit = sol.event_mask
         outcome = jnp.where(diverged_hit, OUTCOME_DIVERGED, outcome)
         outcome = jnp.where(domain_hit, OUTCOME_LEFT_DOMAIN, outcome)
-    return solution_from_states(
+    x0 = _initial_actions(loop.game, y0)
+    x0_ok = jnp.all(jnp.isfinite(cost_values(loop.game, x0))) & jnp.all(
+        jnp.isfinite(pseudo_gradient(loop.game, x0))
+    )
+    solution = solution_from_states(
         loop, sol.ts, sol.ys, x_star, sol.result, sol.stats, outcome=outcome
     )
+    return solution, x0_ok
 
 
 def solution_from_states(

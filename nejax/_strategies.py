@@ -1,7 +1,7 @@
 """The three ways `montecarlo` integrates a chunk of trajectories (`linear`, `vmap`,
 `batched`), as one compiled function of the problem and the chunk."""
 
-from typing import Optional
+from typing import Any, Optional
 
 import diffrax
 import equinox as eqx
@@ -22,6 +22,7 @@ from ._linear import (
     is_affine,
     propagate,
 )
+from ._progress import announce_compilation
 from ._sharding import shard_over_batch
 from ._solution import (
     OUTCOME_DIVERGED,
@@ -39,24 +40,35 @@ METHODS = ("auto", "linear", "vmap", "batched")
 
 
 class Problem(eqx.Module):
+    """Everything one chunk's computation depends on. Trajectory `i` runs on graph
+    `i % G` (stacked graphs) or a random graph drawn from `fold_in(graph_key, i)`,
+    and with game parameters `param_batch[i % P]` (when given) and their Nash
+    equilibrium `x_stars[i % P]`."""
+
     game: Game
     agents: Agents
     graph: Optional[Graph]
     graph_mode: str = eqx.field(static=True)  # none | fixed | stacked | random
     edge_probability: float = eqx.field(static=True)
     graph_key: Optional[Array]
+    param_batch: Any  # None, or the game's params with a leading axis P
     template: LoopState  # the initial state with w(0) = 0
-    x_star: Array  # flat
+    x_stars: Array  # (P, n), flat; P = 1 without a parameter batch
     ts: Array
     tol: Array
     method: str = eqx.field(static=True)
     solver: diffrax.AbstractSolver
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
+    rtol: Array
+    atol: Array
     max_steps: int = eqx.field(static=True)
     num_devices: int = eqx.field(static=True)
     divergence_bound: Optional[Array]
     check_domain: bool = eqx.field(static=True, default=True)
+
+    @property
+    def varying(self) -> bool:
+        """Whether the closed loop differs between trajectories (graphs or params)."""
+        return self.graph_mode in ("stacked", "random") or self.param_batch is not None
 
 
 
@@ -76,8 +88,22 @@ def graph_for(problem: Problem, idx) -> Optional[Graph]:
     )
 
 
+def game_for(problem: Problem, idx) -> Game:
+    """Trajectory `idx`'s game (its parameters), inside the trace."""
+    if problem.param_batch is None:
+        return problem.game
+    count = problem.x_stars.shape[0]
+    params = jax.tree_util.tree_map(lambda a: a[idx % count], problem.param_batch)
+    return eqx.tree_at(lambda g: g.params, problem.game, params)
+
+
+def x_star_for(problem: Problem, idx) -> Array:
+    """Trajectory `idx`'s Nash equilibrium (flat)."""
+    return problem.x_stars[idx % problem.x_stars.shape[0]]
+
+
 def loop_for(problem: Problem, idx) -> ClosedLoop:
-    return ClosedLoop(problem.game, problem.agents, graph_for(problem, idx))
+    return ClosedLoop(game_for(problem, idx), problem.agents, graph_for(problem, idx))
 
 
 def _lambda2(problem: Problem, loop: ClosedLoop) -> Array:
@@ -90,9 +116,9 @@ def _with_w(template: LoopState, w: Array) -> LoopState:
     return eqx.tree_at(lambda s: s.exosystem, template, w)
 
 
-def _ne_error(problem: Problem, loop: ClosedLoop, y: LoopState) -> Array:
+def _ne_error(loop: ClosedLoop, y: LoopState, x_star: Array) -> Array:
     x = loop.game.padded_to_flat(y.actions)
-    return jnp.linalg.norm(x - problem.x_star)
+    return jnp.linalg.norm(x - x_star)
 
 
 def _final_actions(loop: ClosedLoop, y: LoopState) -> Array:
@@ -117,10 +143,9 @@ def _events(problem: Problem, y0_scale):
     (left the domain), or a state beyond the divergence bound (diverged)."""
     if problem.divergence_bound is None:
         return None, None
-    game = problem.game
-    bound = problem.divergence_bound * (y0_scale + jnp.max(jnp.abs(problem.x_star)))
+    bound = problem.divergence_bound * (y0_scale + jnp.max(jnp.abs(problem.x_stars)))
 
-    def left_domain(y):
+    def left_domain(y, game):
         x = game.to_profile(game.padded_to_flat(y.actions))
         return ~jnp.all(jnp.isfinite(cost_values(game, x)))
 
@@ -151,11 +176,12 @@ def _outcome(result, event_mask) -> Array:
 
 def _diffrax_one(problem: Problem, idx, w):
     loop = loop_for(problem, idx)
+    x_star = x_star_for(problem, idx)
     y0 = _with_w(problem.template, w)
     ts = problem.ts
     saveat = diffrax.SaveAt(
         subs=[
-            diffrax.SubSaveAt(ts=ts, fn=lambda t, y, a: _ne_error(problem, loop, y)),
+            diffrax.SubSaveAt(ts=ts, fn=lambda t, y, a: _ne_error(loop, y, x_star)),
             diffrax.SubSaveAt(t1=True),
         ]
     )
@@ -163,7 +189,10 @@ def _diffrax_one(problem: Problem, idx, w):
     event = None
     if left_domain is not None:
         event = diffrax.Event(
-            (lambda t, y, a, **kw: left_domain(y), lambda t, y, a, **kw: diverged(y))
+            (
+                lambda t, y, a, **kw: left_domain(y, loop.game),
+                lambda t, y, a, **kw: diverged(y),
+            )
         )
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(loop.vector_field),
@@ -205,27 +234,26 @@ def _batch_max_rms(tree) -> Array:
 
 def _batched_state(problem: Problem, batch):
     idx, w = batch
-    game, agents = problem.game, problem.agents
-    varying = problem.graph_mode in ("stacked", "random")
     base = loop_for(problem, idx[0])
-    if varying:
-        graphs = jax.vmap(lambda i: graph_for(problem, i))(idx)
+    x_stars = jax.vmap(lambda i: x_star_for(problem, i))(idx)
+    if problem.varying:
+        loops = jax.vmap(lambda i: loop_for(problem, i))(idx)
 
         def field(t, ys, args):
-            return jax.vmap(
-                lambda g, y: ClosedLoop(game, agents, g).vector_field(t, y)
-            )(graphs, ys)
+            return jax.vmap(lambda loop, y: loop.vector_field(t, y))(loops, ys)
 
-        lambda2 = jax.vmap(algebraic_connectivity)(graphs)
+        lambda2 = jax.vmap(lambda loop: _lambda2(problem, loop))(loops)
+        games = loops.game
     else:
 
         def field(t, ys, args):
             return jax.vmap(lambda y: base.vector_field(t, y))(ys)
 
         lambda2 = jnp.broadcast_to(_lambda2(problem, base), idx.shape)
+        games = None
 
     def save_ne(t, ys, args):
-        return jax.vmap(lambda y: _ne_error(problem, base, y))(ys)
+        return jax.vmap(lambda y, x: _ne_error(base, y, x))(ys, x_stars)
 
     y0 = jax.vmap(lambda wi: _with_w(problem.template, wi))(w)
     saveat = diffrax.SaveAt(
@@ -238,10 +266,12 @@ def _batched_state(problem: Problem, batch):
         # One solve for the chunk: stop at the first bad trajectory; the chunk is
         # then rerun with `vmap` so that only that trajectory is marked.
         def any_left(t, ys, a, **kw):
-            return jnp.any(jax.vmap(left_domain)(ys))
+            if games is None:
+                return jnp.any(jax.vmap(lambda y: left_domain(y, base.game))(ys))
+            return jnp.any(jax.vmap(left_domain)(ys, games))
 
         def any_diverged(t, ys, a, **kw):
-            bound = problem.divergence_bound * (scales + jnp.max(jnp.abs(problem.x_star)))
+            bound = problem.divergence_bound * (scales + jnp.max(jnp.abs(problem.x_stars)))
             size = jnp.stack(
                 [jnp.max(jnp.abs(v.reshape(v.shape[0], -1)), axis=1, initial=0.0) for v in jax.tree_util.tree_leaves(ys)]
             )
@@ -317,7 +347,7 @@ def _linear_fixed(problem: Problem, batch, maps):
     b = w.shape[0]
     a = jnp.concatenate([jnp.ones((b, 1), w.dtype), w.reshape(b, -1)], axis=1)
     x = jnp.einsum("bp,tnp->btn", a, X)
-    ne = jnp.linalg.norm(x - problem.x_star[None, None, :], axis=-1)
+    ne = jnp.linalg.norm(x - problem.x_stars[0][None, None, :], axis=-1)
     loop = loop_for(problem, idx[0])
     game = problem.game
     return dict(
@@ -325,23 +355,22 @@ def _linear_fixed(problem: Problem, batch, maps):
         consensus=jnp.linalg.norm(a @ C.T, axis=-1),
         actions=game.to_profile(x[:, -1]),
         code=jnp.full((b,), SUCCESS, jnp.int32),
-        outcome=_linear_outcome(problem, x, a),
+        outcome=_linear_outcome(problem, game, x, a),
         lambda2=jnp.broadcast_to(_lambda2(problem, loop), (b,)),
     )
 
 
-def _linear_outcome(problem: Problem, x, a) -> Array:
+def _linear_outcome(problem: Problem, game: Game, x, a) -> Array:
     """`simulate`'s verdicts at the save times: `"left_domain"` when a cost is not
     finite at the actions, `"diverged"` when the actions pass the divergence bound."""
     b = x.shape[0]
     if problem.divergence_bound is None:
         return jnp.zeros((b,), jnp.int32)
-    game = problem.game
     scale = 1.0 + jnp.maximum(
         jnp.max(jnp.abs(a[:, 1:]), axis=1, initial=0.0),
         jnp.max(jnp.abs(problem.template.actions)),
     )
-    bound = problem.divergence_bound * (scale + jnp.max(jnp.abs(problem.x_star)))
+    bound = problem.divergence_bound * (scale + jnp.max(jnp.abs(problem.x_stars)))
     size = jnp.max(jnp.abs(x.reshape(b, -1)), axis=1)
     diverged = ~(size <= bound)
     outcome = jnp.where(diverged, OUTCOME_DIVERGED, OUTCOME_SUCCESSFUL)
@@ -361,11 +390,11 @@ def _linear_varying(problem: Problem, batch):
         a = jnp.concatenate([jnp.ones((1,), wi.dtype), wi.reshape(-1)])
         x = X @ a
         return dict(
-            ne=jnp.linalg.norm(x - problem.x_star[None, :], axis=-1),
+            ne=jnp.linalg.norm(x - x_star_for(problem, i)[None, :], axis=-1),
             consensus=jnp.linalg.norm(C @ a),
             actions=problem.game.to_profile(x[-1]),
             code=jnp.asarray(SUCCESS, jnp.int32),
-            outcome=_linear_outcome(problem, x[None], a[None])[0],
+            outcome=_linear_outcome(problem, loop.game, x[None], a[None])[0],
             lambda2=_lambda2(problem, loop),
         )
 
@@ -383,7 +412,10 @@ def _settling(ts, ne, tol):
 def compute_chunk(problem: Problem, idx, w, valid, maps):
     """One chunk of trajectories (padded to the chunk size; `valid` marks real ones)."""
     method = problem.method
-    if method == "linear" and problem.graph_mode in ("none", "fixed"):
+    announce_compilation(
+        f"the {method} strategy for chunks of {idx.shape[0]} trajectories"
+    )
+    if method == "linear" and not problem.varying:
         def sub(params, batch):
             prob, mp = params
             return _linear_fixed(prob, batch, mp)
@@ -438,6 +470,7 @@ def run_chunk(problem: Problem, idx, w, valid, maps):
 
 @eqx.filter_jit
 def fixed_graph_linear_maps(problem: Problem):
+    announce_compilation("the closed loop's matrix exponential (the linear path)")
     return _linear_maps(problem, loop_for(problem, jnp.zeros((), jnp.int32)))
 
 

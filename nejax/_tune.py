@@ -40,6 +40,7 @@ from ._custom_types import Array, ArrayLike, Float, Int
 from ._disturbance import Exosystem, observer_gain
 from ._game import equilibrium_or_given, Game
 from ._graph import Graph, is_connected
+from ._progress import announce_compilation, Stopwatch
 from ._simulate import simulate
 from ._solution import Solution
 
@@ -557,108 +558,113 @@ def tune(
         x_star,
         divergence_bound,
     )
-    n_a = game.num_agents
-    agents = agents.broadcast(n_a)
-    params0 = gain_parameters(
-        agents, observer=tune_observer, prediction=tune_prediction, margin=margin
-    )
-    initial_agents = agents_from_gains(params0, agents)
-    shape = (n_a, agents.exosystem_size)
-    options["x_star"] = equilibrium_or_given(game, options["x_star"], jnp.result_type(float))
-    key_train, key_val = jax.random.split(key)
-
-    def loss_and_grad(params, w0s, weights, graph_batch):
-        return _loss_and_grad(
-            params, agents, game, w0s, weights, graph_batch, loss_fn, options
-        )
-
-    @eqx.filter_jit
-    @eqx.debug.assert_max_traces(max_traces=1)
-    def update(params, opt_state, value, grads):
-        leaves = jax.tree_util.tree_leaves(grads)
-        finite = jnp.isfinite(value) & jnp.all(
-            jnp.stack([jnp.all(jnp.isfinite(g)) for g in leaves])
-        )
-        grads = jax.tree_util.tree_map(lambda g: jnp.where(finite, g, 0.0), grads)
-        updates, new_state = optimizer.update(grads, opt_state, params)
-        new_params = eqx.apply_updates(params, updates)
-        keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
-        new_params = jax.tree_util.tree_map(keep, new_params, params)
-        new_state = jax.tree_util.tree_map(keep, new_state, opt_state)
-        return new_params, new_state, ~finite
-
-    fresh_w = resample and _is_sampler(W)
-    fresh_g = resample and callable(graphs) and not isinstance(graphs, Graph)
-    fixed_w = None if fresh_w else _draw(W, key_train, batch_size, "W", shape)
-    fixed_g = None if fresh_g else _draw_graphs(graphs, key_train, n_a)
-
-    def training_batch(s):
-        k = jax.random.fold_in(key_train, s)
-        w0s = _draw(W, k, batch_size, "W", shape) if fresh_w else fixed_w
-        g = _draw_graphs(graphs, jax.random.fold_in(k, 1), n_a) if fresh_g else fixed_g
-        return w0s, g
-
-    w_first, g_first = training_batch(0)
-    size = w_first.shape[0]
-    ones = jnp.ones(size, w_first.dtype)
-    # Held-out data, drawn once with a key the training draws never use.
-    w_val = _draw(
-        W if validation is None else validation,
-        key_val,
-        validation_size,
-        "W" if validation is None else "validation",
-        shape,
-    )
-    g_val = _draw_graphs(graphs, jax.random.fold_in(key_val, 1), n_a)
-    if g_val is not None and g_val.adjacency.shape != g_first.adjacency.shape:
-        raise ValueError(
-            "`graphs` must give batches of the same size every time; got "
-            f"{g_first.adjacency.shape[0]} and {g_val.adjacency.shape[0]} graphs."
-        )
-
-    def validate(params):
-        total, count, failed = 0.0, 0.0, 0
-        for lo in range(0, w_val.shape[0], size):
-            chunk = w_val[lo : lo + size]
-            weights = jnp.zeros(size, chunk.dtype).at[: chunk.shape[0]].set(1.0)
-            pad = jnp.broadcast_to(
-                chunk[:1], (size - chunk.shape[0],) + chunk.shape[1:]
-            )
-            (_, (t, c, f)), _ = loss_and_grad(
-                params, jnp.concatenate([chunk, pad]), weights, g_val
-            )
-            total, count, failed = total + t, count + c, failed + f
-        mean = jnp.where(count > 0, total / jnp.maximum(count, 1.0), jnp.nan)
-        return mean, jnp.asarray(failed)
+    from tqdm.auto import tqdm
 
     start = time.perf_counter()
-    traces = eqx.debug.get_num_traces(_loss_and_grad_traced)
-    val_before, val_fail_before = validate(params0)
-    params = params0
-    opt_state = optimizer.init(params)
-    history, failures, skipped = [], [], []
-    checked = [(0, float(val_before), params0, val_fail_before)]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=steps, desc="tune", leave=True, mininterval=2.0)
-    for s in range(steps):
-        w0s, g = (w_first, g_first) if s == 0 else training_batch(s)
-        (value, (_, _, failed)), grads = loss_and_grad(params, w0s, ones, g)
-        params, opt_state, skip = update(params, opt_state, value, grads)
-        history.append(value)
-        failures.append(failed)
-        skipped.append(skip)
-        if (s + 1) % validate_every == 0 or s + 1 == steps:
-            val, val_fail = validate(params)
-            checked.append((s + 1, float(val), params, val_fail))
-        if bar is not None:
-            bar.set_postfix(
-                loss=f"{float(value):.4g}", failed=int(failed), refresh=False
+    # The bar exists from here, so that its clock includes the Nash equilibrium, the
+    # first validation and the compilation.
+    bar = tqdm(total=steps, desc="tune", disable=not progress, mininterval=2.0)
+    watch = Stopwatch(
+        "nejax.tune",
+        "the loss and its gradient through the closed loop",
+        enabled=progress,
+        write=tqdm.write,
+    )
+    try:
+        with watch:
+            n_a = game.num_agents
+            agents = agents.broadcast(n_a)
+            params0 = gain_parameters(
+                agents, observer=tune_observer, prediction=tune_prediction, margin=margin
             )
-            bar.update(1)
-    if bar is not None:
+            initial_agents = agents_from_gains(params0, agents)
+            shape = (n_a, agents.exosystem_size)
+            options["x_star"] = equilibrium_or_given(game, options["x_star"], jnp.result_type(float))
+            key_train, key_val = jax.random.split(key)
+
+            def loss_and_grad(params, w0s, weights, graph_batch):
+                return _loss_and_grad(
+                    params, agents, game, w0s, weights, graph_batch, loss_fn, options
+                )
+
+            @eqx.filter_jit
+            @eqx.debug.assert_max_traces(max_traces=1)
+            def update(params, opt_state, value, grads):
+                leaves = jax.tree_util.tree_leaves(grads)
+                finite = jnp.isfinite(value) & jnp.all(
+                    jnp.stack([jnp.all(jnp.isfinite(g)) for g in leaves])
+                )
+                grads = jax.tree_util.tree_map(lambda g: jnp.where(finite, g, 0.0), grads)
+                updates, new_state = optimizer.update(grads, opt_state, params)
+                new_params = eqx.apply_updates(params, updates)
+                keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
+                new_params = jax.tree_util.tree_map(keep, new_params, params)
+                new_state = jax.tree_util.tree_map(keep, new_state, opt_state)
+                return new_params, new_state, ~finite
+
+            fresh_w = resample and _is_sampler(W)
+            fresh_g = resample and callable(graphs) and not isinstance(graphs, Graph)
+            fixed_w = None if fresh_w else _draw(W, key_train, batch_size, "W", shape)
+            fixed_g = None if fresh_g else _draw_graphs(graphs, key_train, n_a)
+
+            def training_batch(s):
+                k = jax.random.fold_in(key_train, s)
+                w0s = _draw(W, k, batch_size, "W", shape) if fresh_w else fixed_w
+                g = _draw_graphs(graphs, jax.random.fold_in(k, 1), n_a) if fresh_g else fixed_g
+                return w0s, g
+
+            w_first, g_first = training_batch(0)
+            size = w_first.shape[0]
+            ones = jnp.ones(size, w_first.dtype)
+            # Held-out data, drawn once with a key the training draws never use.
+            w_val = _draw(
+                W if validation is None else validation,
+                key_val,
+                validation_size,
+                "W" if validation is None else "validation",
+                shape,
+            )
+            g_val = _draw_graphs(graphs, jax.random.fold_in(key_val, 1), n_a)
+            if g_val is not None and g_val.adjacency.shape != g_first.adjacency.shape:
+                raise ValueError(
+                    "`graphs` must give batches of the same size every time; got "
+                    f"{g_first.adjacency.shape[0]} and {g_val.adjacency.shape[0]} graphs."
+                )
+
+            def validate(params):
+                total, count, failed = 0.0, 0.0, 0
+                for lo in range(0, w_val.shape[0], size):
+                    chunk = w_val[lo : lo + size]
+                    weights = jnp.zeros(size, chunk.dtype).at[: chunk.shape[0]].set(1.0)
+                    pad = jnp.broadcast_to(
+                        chunk[:1], (size - chunk.shape[0],) + chunk.shape[1:]
+                    )
+                    (_, (t, c, f)), _ = loss_and_grad(
+                        params, jnp.concatenate([chunk, pad]), weights, g_val
+                    )
+                    total, count, failed = total + t, count + c, failed + f
+                mean = jnp.where(count > 0, total / jnp.maximum(count, 1.0), jnp.nan)
+                return mean, jnp.asarray(failed)
+
+            traces = eqx.debug.get_num_traces(_loss_and_grad_traced)
+            val_before, val_fail_before = validate(params0)
+            params = params0
+            opt_state = optimizer.init(params)
+            history, failures, skipped = [], [], []
+            checked = [(0, float(val_before), params0, val_fail_before)]
+            for s in range(steps):
+                w0s, g = (w_first, g_first) if s == 0 else training_batch(s)
+                (value, (_, _, failed)), grads = loss_and_grad(params, w0s, ones, g)
+                params, opt_state, skip = update(params, opt_state, value, grads)
+                history.append(value)
+                failures.append(failed)
+                skipped.append(skip)
+                if (s + 1) % validate_every == 0 or s + 1 == steps:
+                    val, val_fail = validate(params)
+                    checked.append((s + 1, float(val), params, val_fail))
+                bar.set_postfix(loss=f"{float(value):.4g}", failed=int(failed), refresh=False)
+                bar.update(1)
+    finally:
         bar.close()
     wall = time.perf_counter() - start
     # Every call above has the same structure: the simulator compiled at most once.
@@ -754,6 +760,7 @@ def _objective(params, agents, game, w0s, weights, graph_batch, loss_fn, options
 def _loss_and_grad_traced(
     params, agents, game, w0s, weights, graph_batch, loss_fn, options
 ):
+    announce_compilation()
     return eqx.filter_value_and_grad(_objective, has_aux=True)(
         params, agents, game, w0s, weights, graph_batch, loss_fn, options
     )

@@ -154,9 +154,9 @@ def test_newton_alone_fails_where_the_fallback_succeeds():
 
     game, x_star = _monotone_game(6)
     x0 = jnp.zeros((6, 1))
-    _, res, _, _ = _game._newton(game, x0, 1e-10, 1e-10, 256)
+    _, res, _, _, _ = _game._newton(game, x0, 1e-10, 1e-10, 256)
     assert float(res) > 1.0  # the case the fallback exists for
-    x, res = _game._trust_region(game, x0, 1e-10, 1e-10, 256)
+    x, res, _, _ = _game._trust_region(game, x0, 1e-10, 1e-10, 256)
     np.testing.assert_allclose(np.asarray(x)[:, 0], x_star, atol=1e-10)
 
 

@@ -298,3 +298,38 @@ def test_batched_agrees_across_chunk_sizes_within_the_tolerance():
     # ... and the trajectories do depend on the chunk's composition (one step size),
     # which is what the docstring says.
     assert any(np.any(o.final_actions != runs[0].final_actions) for o in runs[1:])
+
+
+def _priced_cost(i, x, p):
+    # J_i = x_i^2 / 2 + 0.1 x_i sum_j x_j - a_i x_i: F = (1.1 I + 0.1 11^T) x - a.
+    return 0.5 * x[i, 0] ** 2 + 0.1 * x[i, 0] * jnp.sum(x) - p["a"][i] * x[i, 0]
+
+
+def test_a_parameter_sweep_matches_single_runs_and_compiles_once():
+    base = nx.Game(_priced_cost, num_agents=2, params={"a": jnp.array([1.0, 0.5])})
+    prices = jnp.array([[1.0, 0.5], [0.2, -0.3], [2.0, 1.0]])
+    agents = nx.Agents(order=1, disturbance=nx.disturbance.constant(1))
+    M = 1.0 * np.eye(2) + 0.1 + 0.1 * np.eye(2)
+    options = dict(t1=8.0, key=jax.random.PRNGKey(3), num_saves=9, progress=False)
+    for method in ("linear", "batched"):
+        sweep = nx.montecarlo(base, agents, nx.Box(-1.0, 1.0), 6, params={"a": prices},
+                              method=method, **options)
+        for k in range(6):
+            a = prices[k % 3]
+            np.testing.assert_allclose(
+                np.linalg.solve(M, np.asarray(a)), np.asarray(sweep.final_actions[k, :, 0]),
+                atol=5e-3,
+            )
+            single = nx.montecarlo(
+                nx.Game(_priced_cost, num_agents=2, params={"a": a}), agents,
+                sweep.w0[k:k + 1], method=method, **options,
+            )
+            # `batched` shares one step size per chunk: equal within the tolerance.
+            atol = 1e-12 if method == "linear" else 1e-6
+            np.testing.assert_allclose(single.final_ne_error, sweep.final_ne_error[k:k + 1],
+                                       rtol=0, atol=atol)
+        # Other prices, same structure: no new compilation.
+        before = _strategies.run_chunk._cached._cache_size()
+        nx.montecarlo(base, agents, nx.Box(-1.0, 1.0), 6, params={"a": prices + 0.5},
+                      method=method, **options)
+        assert _strategies.run_chunk._cached._cache_size() == before

@@ -192,3 +192,13 @@ def test_unknown_scheme(osnr_full):
     sc = osnr_full
     with pytest.raises(ValueError, match="is not one of scenario 'osnr_full'"):
         sc.simulate("disturbance_free")
+
+
+def test_the_stored_osnr_graph_is_the_seeded_random_graph():
+    from nejax import _scenarios
+
+    drawn = _scenarios._random_adjacency(
+        jax.random.PRNGKey(_scenarios.OSNR_GRAPH_SEED), 10, _scenarios.OSNR_EDGE_PROBABILITY
+    )
+    np.testing.assert_array_equal(np.asarray(drawn), np.asarray(scenarios.osnr_graph().adjacency))
+    assert abs(float(scenarios.osnr_graph().lambda2) - 2.6136) < 1e-4

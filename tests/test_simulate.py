@@ -355,3 +355,28 @@ def test_grad_wrt_gains_and_coefficients():
         fd = (value_and_grad(plus)[0] - value_and_grad(minus)[0]) / (2 * h)
         assert abs(float(fd)) > 1e-4
         np.testing.assert_allclose(where(grads)[idx], fd, rtol=1e-4)
+
+
+def _priced_cost(i, x, p):
+    return 0.5 * x[i, 0] ** 2 + 0.1 * x[i, 0] * jnp.sum(x) - p["a"][i] * x[i, 0]
+
+
+def test_vmap_and_grad_over_game_parameters():
+    agents = nx.Agents(order=1, disturbance=nx.disturbance.constant(1))
+    prices = jnp.array([[1.0, 0.5], [0.2, -0.3], [2.0, 1.0]])
+    w0 = jnp.array([[0.3], [-0.2]])
+
+    def final_actions(a):
+        game = nx.Game(_priced_cost, num_agents=2, params={"a": a})
+        sol = nx.simulate(game, agents, t1=3.0, w0=w0, num_saves=4, rtol=1e-10, atol=1e-10)
+        return sol.actions[-1, :, 0]
+
+    batch = jax.vmap(final_actions)(prices)
+    for k in range(3):
+        np.testing.assert_allclose(batch[k], final_actions(prices[k]), rtol=0, atol=1e-12)
+    # d x_1(t1) / d a_2 against central differences (the NE moves with a too).
+    g = jax.grad(lambda a: final_actions(a)[0])(prices[0])
+    h = 1e-5
+    e = jnp.array([0.0, h])
+    fd = (final_actions(prices[0] + e)[0] - final_actions(prices[0] - e)[0]) / (2 * h)
+    np.testing.assert_allclose(g[1], fd, rtol=1e-5)
