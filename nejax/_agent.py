@@ -73,19 +73,33 @@ class Agents(eqx.Module):
     estimates.
 
     Every argument is either one value shared by all agents or a sequence with one
-    value per agent; orders, action sizes and exosystems may differ between agents.
+    value per agent (the nested form below); orders, action sizes and exosystems may
+    differ between agents. Shared values make an `Agents` of one entry, broadcast to
+    the game's `N` agents by `ClosedLoop`; with per-agent values, every per-agent
+    argument needs exactly `N` entries.
 
     **Arguments:**
 
-    - `order`: $r_i \\geq 1$ (1: velocity-actuated, 2: force-actuated).
-    - `b`: the prediction gain $b_i > 0$ of order-2 agents ($c_1 = b_i$; default 1).
+    - `order`: $r_i \\geq 1$ (1: velocity-actuated, 2: force-actuated): an `int`, or
+      one per agent, `order=[1, 2, 2]`.
+    - `b`: the prediction gain $b_i > 0$ of order-2 agents ($c_1 = b_i$; default 1):
+      a number, or one per agent.
     - `coefficients`: $c_1, \\dots, c_{r-1}$ for any order, with $c_{r-1} > 0$ and
-      $c_{r-1}s^{r-1} + \\dots + c_1 s + 1$ Hurwitz (default $(s + 1)^{r-1}$).
-    - `disturbance`: an `Exosystem` $(S_i, D_i)$ or `None` (no disturbance).
-    - `observer_poles`: the spectrum of $S_i - K_i D_i$ (default all $-1$; no gain is
-      designed without internal model unless poles or `K` are given).
-    - `K`: the observer gain $K_i$ of shape `(q_i, n_i)`, instead of `observer_poles`.
-    - `internal_model`: `False` gives the paper's gradient-play baselines (no $\\xi_i$).
+      $c_{r-1}s^{r-1} + \\dots + c_1 s + 1$ Hurwitz (default $(s + 1)^{r-1}$): one
+      flat list shared by all agents, `coefficients=[3., 3.]` (order 3), or a list
+      of lists, one per agent, `coefficients=[[], [2.], [3., 3.]]` for orders 1, 2, 3.
+    - `disturbance`: an `Exosystem` $(S_i, D_i)$ or `None` (no disturbance), or one
+      per agent, `disturbance=[nx.disturbance.constant(2), None, ...]`.
+    - `observer_poles`: the spectrum of $S_i - K_i D_i$, $q_i$ values (default all
+      $-1$; no gain is designed without internal model unless poles or `K` are
+      given). A flat list is shared by all agents, `observer_poles=[-2., -2.]`; a
+      list of lists is per agent, agent `i`'s of length $q_i$, e.g.
+      `observer_poles=[[-2., -2.], [-30., -31., -32.]]` for a constant 2-D
+      disturbance and a bias-plus-tone one ($q_i$ = 2 and 3).
+    - `K`: the observer gain $K_i$ of shape `(q_i, n_i)`, instead of `observer_poles`:
+      one 2-D array shared by all, or a list of them, one per agent.
+    - `internal_model`: `False` gives the paper's gradient-play baselines (no $\\xi_i$);
+      shared by all agents.
     """
 
     orders: tuple[int, ...] = eqx.field(static=True)

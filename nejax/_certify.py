@@ -72,7 +72,7 @@ class AgentCheck(eqx.Module):
 
 
 class Certificate(eqx.Module):
-    """The report of [`nejax.certify`][]; printed as text, and as Markdown in a notebook.
+    """The report of `nejax.certify`; printed as text, and as Markdown in a notebook.
 
     Theory constants (over `region` unless `exact`):
 
@@ -515,7 +515,7 @@ def certify(
 
     **Arguments:**
 
-    - `game`, `agents`, `graph`: the closed loop, as for [`nejax.simulate`][]
+    - `game`, `agents`, `graph`: the closed loop, as for `nejax.simulate`
       (`graph=None`: full information).
     - `region`: where the non-quadratic estimates hold: `None` (a box of half-width
       $0.1 \\max(1, \\|x^*\\|_\\infty)$ around $x^*$, halved, up to 7 times, until

@@ -165,6 +165,13 @@ def build_parser() -> argparse.ArgumentParser:
         "scenario's w0",
     )
     p.add_argument(
+        "--start",
+        choices=("equilibrium", "scenario"),
+        default="equilibrium",
+        help="initial state: at rest at the NE with a zero disturbance estimate (the NE "
+        "error is then due to w(0) alone), or the scenario's initial condition",
+    )
+    p.add_argument(
         "--t1", type=positive_float, default=None, help="horizon (default: the scenario's)"
     )
     p.add_argument(

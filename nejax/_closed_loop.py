@@ -43,7 +43,10 @@ class ClosedLoop(eqx.Module):
       information.
 
     `ClosedLoop.vector_field(t, state, args)` is the right-hand side, usable directly
-    as a `diffrax.ODETerm`. Every closed loop of the paper is a configuration:
+    as a `diffrax.ODETerm`; `ClosedLoop.initial_state` builds its `LoopState` from
+    initial conditions (`w0` of shape `(N, q)` or a per-agent list). Every closed
+    loop of the paper is a configuration of `Agents(order, internal_model)` and
+    `graph`:
 
     | paper | order | graph | internal_model |
     |---|---|---|---|
@@ -264,8 +267,13 @@ class ClosedLoop(eqx.Module):
         - `xi0`: observer states, shape `(N, q)`.
         - `estimates0`: partial information only, shape `(N, *profile_shape)`; entry `i`
           is agent `i`'s initial estimate of the profile (own block unused).
-        - `w0`: exosystem states, shape `(N, q)`, or a list of `N` arrays of sizes
-          $q_i$.
+        - `w0`: the exosystem states $w_i(0)$, shape `(N, q)`: row `i` is agent `i`'s,
+          `q` is the largest exosystem size $\\max_i q_i$, and a row of a smaller
+          exosystem (or of an agent without disturbance, $q_i = 0$) is zero-padded
+          (the padding is never read). Or a list of `N` arrays of sizes $q_i$, which
+          is padded for you: `w0=[[0.5, 0.], [2.5, 0., 0.25]]` for $q = (2, 3)$.
+          The disturbance is $d_i(t) = D_i e^{S_i t} w_i(0)$; a constant disturbance
+          (`nejax.disturbance.constant`) has $w_i = d_i$.
         """
         game, agents = self.game, self.agents
         dtype = jnp.result_type(float)

@@ -32,13 +32,17 @@ class Game(eqx.Module):
     Costs come in one of two forms:
 
     - one vectorised callable `cost(i, x) -> scalar`, with `x` of shape `(N, dim)`
-      (every agent's action) and `i` the agent's 0-based index, passed as a *traced*
-      integer (index arrays with it, `r[i]`, after making them JAX arrays; do not
-      use it in Python `if`s); all agents then have action size `dim`, and tracing
-      costs the same for `N = 5` or `N = 1000`;
+      (row `j` is agent `j`'s action) and `i` the agent's **0-based** index (agent 1
+      of the paper is `i = 0`), passed as a *traced* integer scalar: the cost is
+      traced once for all agents under `jax.vmap`, so index JAX arrays with it
+      (`r[i]`, `x[i]`; make `r` a `jnp` array first, numpy arrays cannot be indexed
+      by a tracer) and branch with `jnp.where` / `jax.lax.switch`, never a Python
+      `if i == 0`. All agents then have action size `dim`, and tracing costs the
+      same for `N = 5` or `N = 1000`;
     - a sequence of callables `[J_1, ..., J_N]`, each `J_i(x) -> scalar` on the
-      stacked profile `x` of shape `(n,)`, `n = sum(action_sizes)`, for agents of
-      different action sizes.
+      stacked profile `x` of shape `(n,)`, `n = sum(action_sizes)` (agent `i`'s
+      block is `x[o_i : o_i + n_i]`, `o_i` the sum of the earlier sizes), for agents
+      of different action sizes. Each is traced on its own.
 
     With `params`, every cost takes them as a last argument, `cost(i, x, params)` or
     `J_i(x, params)`. They are data, not part of the compiled program: a sweep over
@@ -55,6 +59,26 @@ class Game(eqx.Module):
       no parameters). Python and numpy numbers in it become JAX arrays.
 
     Action profiles have shape `(N, dim)` for a vectorised cost and `(n,)` otherwise.
+
+    For example, the paper's five robots in the plane, and two agents of action
+    sizes 1 and 2:
+
+    ```python
+    r = jnp.array([[2., -2.], [-2., -2.], [-4., 2.], [2., -4.], [3., 3.]])
+
+    def cost(i, x):                 # i: traced 0-based index; x: shape (5, 2)
+        return x[i] @ x[i] + x[i] @ r[i] + jnp.sum((x[i][None, :] - x) ** 2)
+
+    game = nx.Game(cost, num_agents=5, dim=2)
+
+    def J1(x):                      # x: shape (3,); agent 1 owns x[0]
+        return x[0] ** 2 + (x[0] - x[1]) ** 2
+
+    def J2(x):                      # agent 2 owns x[1:3]
+        return x[1:] @ x[1:] + jnp.sum((x[1:] - x[0] - 1.0) ** 2)
+
+    game = nx.Game([J1, J2], action_sizes=[1, 2])
+    ```
     """
 
     costs: Union[Callable, tuple[Callable, ...]] = eqx.field(static=True)
@@ -143,7 +167,8 @@ class Game(eqx.Module):
         _check_costs(self, hint)
 
     def cost(self, i, x: Profile) -> Array:
-        """Agent `i`'s cost $J_i$ at the profile `x` (of the game's profile shape)."""
+        """Agent `i`'s cost $J_i$ at the profile `x` (of the game's profile shape);
+        `i` is 0-based."""
         if self.vectorised:
             if self.params is None:
                 return self.costs(i, x)

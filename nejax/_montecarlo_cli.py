@@ -10,6 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 
 
+TIME_UNITS = {"sensor": "s", "osnr": "100 µs"}
+
+
 def disturbance_box(w0, spread: float):
     """The box $w_0 \\pm (\\mathrm{spread}\\,|w_0| + 0.1\\,\\mathrm{spread} \\max|w_0|)$
     around a nominal exosystem state (zero entries vary too)."""
@@ -24,20 +27,33 @@ def run_montecarlo(args: argparse.Namespace) -> int:
     """Run `nejax montecarlo` (arguments already checked by the parser); returns 0 when
     every trajectory converged, 1 otherwise (the results are written either way)."""
     from . import _scenarios
+    from ._closed_loop import ClosedLoop
     from ._montecarlo import montecarlo
 
     scenario = _scenarios.get(args.scenario)
     t1 = scenario.t1 if args.t1 is None else args.t1
     num_saves = min(scenario.num_saves, 401) if args.num_saves is None else args.num_saves
     W = disturbance_box(scenario.w0, args.spread)
+    agents = scenario.agents["internal_model"]
+    if args.start == "equilibrium":
+        # At rest at the NE with a zero disturbance estimate: the NE error is then the
+        # disturbance's doing alone, so every output depends on w(0).
+        loop = ClosedLoop(scenario.game, agents, scenario.graph)
+        start = loop.equilibrium(scenario.x_star)
+        x0, xi0, estimates0 = scenario.x_star, start.observer, start.estimates
+        if estimates0 is not None:
+            estimates0 = estimates0.reshape((-1,) + scenario.game.profile_shape)
+    else:
+        x0, xi0, estimates0 = scenario.x0, scenario.xi0, scenario.estimates0
     print(
-        f"{args.scenario}: W = w0 +- {args.spread:g} (|w0| + 0.1 max|w0|), w0 = "
+        f"{args.scenario}: {args.n} trajectories from the {args.start}; W = w0 +- "
+        f"{args.spread:g} (|w0| + 0.1 max|w0|) around the scenario's w0 = "
         f"{np.round(np.asarray(scenario.w0), 4).tolist()}",
         flush=True,
     )
     result = montecarlo(
         scenario.game,
-        scenario.agents["internal_model"],
+        agents,
         W,
         args.n,
         t1=t1,
@@ -52,20 +68,21 @@ def run_montecarlo(args: argparse.Namespace) -> int:
         rtol=scenario.rtol,
         atol=scenario.atol,
         divergence_bound=scenario.divergence_bound,
-        x0=scenario.x0,
-        xi0=scenario.xi0,
-        estimates0=scenario.estimates0,
+        x0=x0,
+        xi0=xi0,
+        estimates0=estimates0,
         x_star=scenario.x_star,
         progress=not args.quiet,
     )
     out = Path(args.out)
     summary = result.save(out)
-    result.save_plots(out)
+    result.save_plots(out, time_unit=TIME_UNITS["osnr" if args.scenario.startswith("osnr") else "sensor"])
     meta = {
         "scenario": args.scenario,
         "n": args.n,
         "seed": args.seed,
         "spread": args.spread,
+        "start": args.start,
         "t1": float(t1),
         "W": {"low": np.asarray(W.low).tolist(), "high": np.asarray(W.high).tolist()},
     }
@@ -76,4 +93,6 @@ def run_montecarlo(args: argparse.Namespace) -> int:
         f"{summary['num_failed']} failed; worst final NE error "
         f"{summary['worst']['final_ne_error']:.3e}; results in {out}/"
     )
+    for remark in summary["remarks"]:
+        print(f"note: {remark}")
     return 0 if summary["fraction_converged"] == 1.0 else 1

@@ -31,6 +31,9 @@ class MonteCarloSummary(eqx.Module):
     - `worst`: the trajectory with the largest final NE error: its `index`, `w0`,
       `final_ne_error`, `settling_time`, `status`, `lambda2` and `adjacency` (`None` in
       full information).
+    - `remarks`: plain-language notes, e.g. that an output does not vary across the
+      trajectories (its spread is below the save interval or `tol`) and which output
+      varies most instead.
     """
 
     num_trajectories: int
@@ -42,6 +45,7 @@ class MonteCarloSummary(eqx.Module):
     worst: dict
     tol: float
     method: str
+    remarks: tuple = ()
 
     def to_dict(self) -> dict:
         return {
@@ -54,6 +58,7 @@ class MonteCarloSummary(eqx.Module):
             "worst": self.worst,
             "tol": self.tol,
             "method": self.method,
+            "remarks": list(self.remarks),
         }
 
 
@@ -156,6 +161,7 @@ class MonteCarloResult(eqx.Module):
         }
         names, counts = np.unique(self.status.astype(str), return_counts=True)
         return MonteCarloSummary(
+            remarks=tuple(self.remarks()),
             num_trajectories=self.num_trajectories,
             fraction_converged=float(np.mean(self.converged)),
             num_failed=int(np.sum(~self.succeeded)),
@@ -166,6 +172,40 @@ class MonteCarloResult(eqx.Module):
             tol=self.tol,
             method=self.method,
         )
+
+    def remarks(self) -> list[str]:
+        """Notes on what does and does not vary across the trajectories."""
+        notes = []
+        dt = float(self.ts[1] - self.ts[0]) if self.ts.shape[0] > 1 else 0.0
+        settled = self.settling_time[np.isfinite(self.settling_time)]
+        if settled.size > 1 and np.ptp(settled) <= dt:
+            notes.append(
+                f"Every trajectory that settled below {self.tol:g} did so at "
+                f"t = {settled.min():g} (to the save interval {dt:g}): the disturbance "
+                "w(0) does not change the settling time at this resolution; it is set by "
+                "the initial condition and the slowest closed-loop mode."
+            )
+        if settled.size == 0:
+            notes.append(f"No trajectory settled below {self.tol:g} by t1 = {self.ts[-1]:g}.")
+        spreads = {}
+        for name in ("final_ne_error", "peak_ne_error", "settling_time"):
+            v = getattr(self, name)
+            v = v[np.isfinite(v)]
+            if v.size > 1 and np.max(np.abs(v)) > 0:
+                spreads[name] = float(np.ptp(v) / np.max(np.abs(v)))
+        final = self.final_ne_error[np.isfinite(self.final_ne_error)]
+        if final.size > 1 and np.ptp(final) <= self.tol:
+            notes.append(
+                f"The final NE error varies by {np.ptp(final):.3g} < tol = {self.tol:g} "
+                "across the trajectories."
+            )
+        if notes and spreads:
+            name = max(spreads, key=spreads.get)
+            notes.append(
+                f"The output that varies most with w(0) is {name}, by "
+                f"{100 * spreads[name]:.3g} % of its largest value."
+            )
+        return notes
 
     def save(self, out_dir: Union[str, os.PathLike]) -> dict:
         """Write `results.npz` (every per-trajectory array) and `summary.json` to
@@ -199,25 +239,43 @@ class MonteCarloResult(eqx.Module):
 
     # Plots (matplotlib, imported lazily).
 
-    def plot_settling_histogram(self, ax=None):
+    def plot_settling_histogram(self, ax=None, *, time_unit: str = ""):
         """Histogram of the finite settling times; the count that never settled is in
-        the title."""
+        the title, and a settling time that does not vary is said so on the plot."""
         ax = _axes(ax)
+        unit = f" ({time_unit})" if time_unit else ""
         finite = np.isfinite(self.settling_time)
-        ax.hist(self.settling_time[finite], bins=min(50, max(5, int(finite.sum() ** 0.5))))
-        ax.set_xlabel("settling time")
+        times = self.settling_time[finite]
+        dt = float(self.ts[1] - self.ts[0]) if self.ts.shape[0] > 1 else 0.0
+        bins = min(50, max(5, int(finite.sum() ** 0.5)))
+        if times.size and dt > 0 and np.ptp(times) / dt < 50:
+            # Settling times lie on the save grid: one bin per save time.
+            bins = np.arange(times.min() - dt / 2, times.max() + dt, dt)
+        ax.hist(times, bins=bins, color="#0072B2")
+        ax.set_xlabel(f"settling time $t_s${unit}")
         ax.set_ylabel("trajectories")
         ax.set_title(
-            f"settling below {self.tol:g}: {finite.sum()} / {finite.size} "
-            f"({finite.size - finite.sum()} never)"
+            f"Settling below {self.tol:g}: {finite.sum()} of {finite.size} trajectories"
+            f" ({finite.size - finite.sum()} never)",
+            fontsize=10,
         )
+        if times.size > 1 and np.ptp(times) <= dt:
+            ax.text(
+                0.5, 0.6,
+                f"all at $t_s$ = {times.min():g} {time_unit}\n(to the save interval {dt:g}):\n"
+                "w(0) does not change it",
+                transform=ax.transAxes, ha="center", fontsize=9,
+                bbox=dict(facecolor="white", edgecolor="0.6"),
+            )
         return ax
 
-    def plot_settling_vs_lambda2(self, ax=None):
+    def plot_settling_vs_lambda2(self, ax=None, *, time_unit: str = ""):
         """Settling time against $\\lambda_2(L)$ of each trajectory's graph."""
         ax = _axes(ax)
+        unit = f" ({time_unit})" if time_unit else ""
         finite = np.isfinite(self.settling_time)
-        ax.scatter(self.lambda2[finite], self.settling_time[finite], s=6, label="settled")
+        ax.scatter(self.lambda2[finite], self.settling_time[finite], s=6, label="settled",
+                   color="#0072B2")
         if (~finite).any():
             top = np.nanmax(self.settling_time[finite]) if finite.any() else 1.0
             ax.scatter(
@@ -225,37 +283,39 @@ class MonteCarloResult(eqx.Module):
                 np.full((~finite).sum(), top),
                 s=10,
                 marker="x",
-                color="red",
+                color="#D55E00",
                 label="never settled",
             )
             ax.legend()
-        ax.set_xlabel(r"$\lambda_2(L)$")
-        ax.set_ylabel("settling time")
+        ax.set_xlabel(r"algebraic connectivity $\lambda_2(L)$")
+        ax.set_ylabel(f"settling time $t_s${unit}")
+        ax.set_title("Settling time against the graph's connectivity", fontsize=10)
         return ax
 
-    def plot_envelope(self, ax=None):
+    def plot_envelope(self, ax=None, *, time_unit: str = ""):
         """Minimum, geometric mean and maximum NE error over the batch, against time,
         with the worst trajectory."""
         ax = _axes(ax)
+        unit = f" ({time_unit})" if time_unit else ""
         lo, mid, hi = self.envelope
         tiny = np.finfo(float).tiny
-        ax.fill_between(self.ts, np.maximum(lo, tiny), np.maximum(hi, tiny), alpha=0.3, label="min-max")
-        ax.plot(self.ts, np.maximum(mid, tiny), label="geometric mean")
-        ax.plot(self.ts, np.maximum(self.worst_ne_error, tiny), "--", label="worst trajectory")
+        ax.fill_between(self.ts, np.maximum(lo, tiny), np.maximum(hi, tiny), alpha=0.3,
+                        color="#56B4E9", label="min-max")
+        ax.plot(self.ts, np.maximum(mid, tiny), color="#0072B2", label="geometric mean")
+        ax.plot(self.ts, np.maximum(self.worst_ne_error, tiny), "--", color="#D55E00",
+                label="worst trajectory")
         ax.axhline(self.tol, color="k", lw=0.8, ls=":", label="tol")
         ax.set_yscale("log")
-        ax.set_xlabel("t")
-        ax.set_ylabel(r"$\|x(t) - x^*\|$")
+        ax.set_xlabel(f"time $t${unit}")
+        ax.set_ylabel(r"NE error $\|x(t) - x^*\|$")
+        ax.set_title(f"NE error over {self.num_trajectories} trajectories", fontsize=10)
         ax.legend()
         return ax
 
-    def save_plots(self, out_dir: Union[str, os.PathLike]) -> list[Path]:
+    def save_plots(self, out_dir: Union[str, os.PathLike], *, time_unit: str = "") -> list[Path]:
         """Write `settling_histogram.png`, `envelope.png` and (when graphs vary)
-        `settling_vs_lambda2.png` to `out_dir`."""
-        import matplotlib
-
-        matplotlib.use("Agg", force=False)
-        import matplotlib.pyplot as plt
+        `settling_vs_lambda2.png` to `out_dir`, with times labelled in `time_unit`."""
+        from matplotlib.figure import Figure
 
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -266,12 +326,10 @@ class MonteCarloResult(eqx.Module):
             plots.append(("settling_vs_lambda2", self.plot_settling_vs_lambda2))
         paths = []
         for name, fn in plots:
-            fig, ax = plt.subplots(figsize=(6, 4))
-            fn(ax)
-            fig.tight_layout()
+            fig = Figure(figsize=(6, 4), layout="constrained")
+            fn(fig.subplots(), time_unit=time_unit)
             path = out / f"{name}.png"
-            fig.savefig(path, dpi=120)
-            plt.close(fig)
+            fig.savefig(path, dpi=200)
             paths.append(path)
         return paths
 

@@ -13,13 +13,71 @@ from ._progress import Stopwatch
 
 
 FIGURE_TITLES = {
-    "sensor_velocity_full": "Velocity-actuated robots, full information (AgentFullInfo vs GradDyn)",
-    "sensor_velocity_partial": "Velocity-actuated robots, partial information (AgentPartialInfo vs GradDynPartialInfo)",
-    "sensor_force_full": "Force-actuated robots, full information (doubleIntDynDist)",
-    "sensor_force_partial": "Force-actuated robots, partial information (doubleIntDynDistPart)",
+    "sensor_velocity_full": "Velocity-actuated robots, full information: AgentFullInfo vs GradDyn",
+    "sensor_velocity_partial": "Velocity-actuated robots, partial information: AgentPartialInfo vs GradDynPartialInfo",
+    "sensor_force_full": "Force-actuated robots, full information: doubleIntDynDist",
+    "sensor_force_partial": "Force-actuated robots, partial information: doubleIntDynDistPart",
     "osnr_full": "OSNR game, full information: GradDyn vs AgentFullInfo",
-    "osnr_partial": "OSNR game, partial information over G_c: GradDynPartialInfo vs AgentPartialInfo",
+    "osnr_partial": r"OSNR game, partial information over $G_c$: GradDynPartialInfo vs AgentPartialInfo",
 }
+
+# Each file and the figure(s) of the paper it stands for, with a caption.
+PAPER_FIGURES = {
+    "osnr_full": ("Figs. 3 and 4", "OSNR of each channel under gradient play (GradDyn, "
+                  "Fig. 3) and the internal-model agents (AgentFullInfo, Fig. 4), both "
+                  "disturbed by the pilot tones, full information."),
+    "osnr_graph": ("Fig. 5", "The random communication graph $G_c$ of the OSNR game."),
+    "osnr_partial": ("Figs. 6 and 7", "OSNR of each channel under Laplacian-based "
+                     "gradient play (GradDynPartialInfo, Fig. 6) and the internal-model "
+                     "agents (AgentPartialInfo, Fig. 7) over $G_c$."),
+    "sensor_graph": ("Fig. 8", "The communication graph $G_c$ of the sensor network."),
+    "sensor_velocity_full": ("Fig. 9", "Velocity-actuated robots, full information: "
+                             "disturbance-free gradient play (solid), disturbed gradient "
+                             "play GradDyn (dotted) and AgentFullInfo (dashed)."),
+    "sensor_velocity_partial": ("Fig. 10", "Velocity-actuated robots over $G_c$: "
+                                "disturbance-free GradDynPartialInfo (solid), disturbed "
+                                "(dotted) and AgentPartialInfo (dashed)."),
+    "sensor_force_full": ("Fig. 11", "Force-actuated robots, full information: "
+                          "doubleIntDynDist (dashed) against gradient play with (dotted) "
+                          "and without (solid) the disturbance."),
+    "sensor_force_partial": ("Fig. 12", "Force-actuated robots over $G_c$: "
+                             "doubleIntDynDistPart (dashed) against gradient play with "
+                             "(dotted) and without (solid) the disturbance."),
+}
+
+# What differs from the paper, and why.
+DEVIATIONS = (
+    "**OSNR parameters** ($a_i$, $b_i$, $c_i$, $n_i^0$, $P^0$, $\\Gamma$): the paper "
+    "takes them from a reference whose numbers are not available; nejax uses the set of "
+    "`NOTES.md` (in `summary.json` under `params`), chosen so that the NE is interior "
+    "and F strongly monotone near it. OSNR values, hence the figures' scales, differ "
+    "from the paper's.",
+    "**OSNR graph**: the paper's random graph is not given; nejax draws "
+    "`Graph.random(10, key=PRNGKey(30), edge_probability=0.35)`, whose "
+    "$\\lambda_2 = 2.6136$ is the closest to the paper's 2.6158 over the seeds searched "
+    "(0..199, p in 0.2..0.35).",
+    "**Sensor graph**: the paper's random graph is not given either; nejax uses the "
+    "ring 1-2-3-4-5-1 with chords 1-3 and 2-4 ($\\lambda_2 = 2$).",
+    "**Line conventions**: one convention in every figure (solid: gradient play "
+    "without disturbance, dotted: gradient play with it, dashed: the internal-model "
+    "agents). The paper's text uses it for the velocity-actuated robots but calls the "
+    "dotted lines 'the disturbance-free learning algorithm' for the force-actuated "
+    "ones (Figs. 11-12).",
+    "**OSNR drawing**: the pilot tones (10-100 kHz) oscillate far faster than a figure "
+    "can show, so each channel gets its own panel and each scheme is drawn as its "
+    "min-max band and mean over a 0.1 ms window (one period of the slowest tone); the "
+    "paper plots raw curves.",
+    "**Units and initial conditions** (not given in the paper): time in s and "
+    "positions in m for the robots, starting at $x_i(0) = r_i / 2$ at rest; OSNR time "
+    "in units of 100 µs (plotted in ms), powers in mW, $x_i(0) = 0.2$ mW; every "
+    "observer starts with a zero disturbance estimate, $\\xi_i(0) = -K_i v_i^{r-1}(0)$.",
+    "**Observer poles and horizons** (not given): $(-2, -2)$ for the robots, "
+    "$(-30, -31, -32)$ for the OSNR channels; horizons long enough for the slowest "
+    "closed-loop mode (see each scenario's docstring).",
+    "**Gradient play** is simulated as the internal-model loop with $K_i = 0$ and "
+    "$\\xi_i(0) = 0$, which is the same equation (tested against "
+    "`internal_model=False` to 1e-10) and shares its compilation.",
+)
 
 # The paper's qualitative claims, as thresholds on the measured numbers.
 SENSOR_OFFSET_MIN = 0.1  # gradient play's closed-form offset is sqrt(5) * 0.25 = 0.559
@@ -87,23 +145,24 @@ def _checks(name: str, runs: dict[str, dict]) -> list[tuple[str, bool]]:
 
 
 def _figures(name, scenario, solutions, out: pathlib.Path) -> list[str]:
-    from ._plot import plot_graph, plot_osnr, plot_sensor
+    """Write the scenario's figure (and its graph's) as PNG and PDF; returns the file
+    stems."""
+    from ._plot import plot_graph, plot_osnr, plot_sensor, save_figure
 
-    files = []
     title = FIGURE_TITLES.get(name, name)
     if name.startswith("osnr"):
         p = scenario.params
         fig = plot_osnr(solutions, np.asarray(p["n0"]), np.asarray(p["Gamma"]), title=title)
     else:
         fig = plot_sensor(solutions, title=title)
-    fig.savefig(out / f"{name}.png", dpi=110)
-    files.append(f"{name}.png")
+    save_figure(fig, out, name)
+    stems = [name]
     if scenario.graph is not None:
-        graph_name = "osnr_graph.png" if name.startswith("osnr") else "sensor_graph.png"
-        label = "Random communication graph G_c" if name.startswith("osnr") else "Sensor graph G_c"
-        plot_graph(scenario.graph, title=label).savefig(out / graph_name, dpi=110)
-        files.append(graph_name)
-    return files
+        stem = "osnr_graph" if name.startswith("osnr") else "sensor_graph"
+        label = "Random communication graph $G_c$" if name.startswith("osnr") else "Sensor graph $G_c$"
+        save_figure(plot_graph(scenario.graph, title=label), out, stem)
+        stems.append(stem)
+    return stems
 
 
 def run_reproduce(args: argparse.Namespace) -> int:
@@ -187,7 +246,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
                 checks=checks, files=files, seconds=seconds, compile_seconds=watch.compile_s,
                 **extra,
             )
-            print(f"    figures: {', '.join(files)}", flush=True)
+            print(f"    figures: {', '.join(f + '.png/.pdf' for f in files)}", flush=True)
             print(
                 f"    {name}: {seconds:.1f} s in all ({watch.compile_s:.1f} s compiling, "
                 f"{watch.run_s:.1f} s simulating, {seconds - watch.total_s:.1f} s figures)",
@@ -212,18 +271,41 @@ def _report_markdown(
     lines = [
         "# nejax reproduce: Romano & Pavel, Section VI",
         "",
-        f"nejax {summary['nejax_version']}; wall time {total:.1f} s. "
-        "`final NE error` is $\\|x(t_1) - x^*\\|$; `tail fluctuation` is the largest "
-        "(max - min) of one action over the last 10 % of the run.",
+        f"nejax {summary['nejax_version']}; wall time {total:.1f} s. `final NE error` is "
+        "$\\|x(t_1) - x^*\\|$; `tail fluctuation` is the largest (max - min) of one "
+        "action over the last 10 % of the run. Every figure is written as PNG (200 dpi) "
+        "and PDF.",
         "",
+        "## Figures",
+        "",
+        "| file | paper | caption |",
+        "|---|---|---|",
     ]
+    shown = set()
+    for name in summary["scenarios"]:
+        for stem in report.get(name, {}).get("files", []):
+            if stem in shown:
+                continue
+            shown.add(stem)
+            figure, caption = PAPER_FIGURES.get(stem, ("", ""))
+            lines.append(f"| [{stem}.png]({stem}.png), [pdf]({stem}.pdf) | {figure} | {caption} |")
+    lines += ["", "## Deviations from the paper", ""]
+    lines += [f"- {text}" for text in DEVIATIONS]
+    lines.append("")
+    placed = set()
     for name, entry in summary["scenarios"].items():
         rep = report.get(name, {})
-        lines.append(f"## {name}")
+        lines.append(f"## {name}: {FIGURE_TITLES.get(name, name)}")
         lines.append("")
-        for f in rep.get("files", []):
-            lines.append(f"![{f}]({f})  [{f}]({f})")
-        lines.append("")
+        for stem in rep.get("files", []):
+            if stem in placed:
+                continue
+            placed.add(stem)
+            figure, caption = PAPER_FIGURES.get(stem, ("", ""))
+            lines.append(f"![{figure}: {caption}]({stem}.png)")
+            lines.append("")
+            lines.append(f"*{stem}.png ({figure} of the paper): {caption}*")
+            lines.append("")
         if entry["graph"] is not None:
             lines.append(f"Graph: $\\lambda_2$ = {entry['graph']['lambda2']:.4f}.")
             lines.append("")
@@ -261,7 +343,11 @@ def _report_markdown(
             lines.append("")
         for text, ok in rep.get("checks", []):
             lines.append(f"- {'PASS' if ok else 'FAIL'}: {text}")
-        lines.append(f"- {rep.get('seconds', float('nan')):.1f} s")
+        if "seconds" in rep:
+            lines.append(
+                f"- Time: {rep['seconds']:.1f} s in all, of which "
+                f"{rep.get('compile_seconds', float('nan')):.1f} s compiling."
+            )
         lines.append("")
     if failures:
         lines.append("## Failures")

@@ -65,11 +65,17 @@ def simulate(
     - `graph`: the communication graph for partial information; `None` (default) for
       full information.
     - `x0`, `v0`, `xi0`, `estimates0`, `w0`: initial conditions, zero by default; see
-      `ClosedLoop.initial_state`. `w0` is the unknown disturbance state $w(0)$.
+      `ClosedLoop.initial_state` for their shapes. `w0` is the unknown initial state
+      $w(0)$ of the exosystems: shape `(N, q)`, row `i` agent `i`'s $w_i(0)$ with
+      `q` the largest exosystem size (rows of smaller exosystems zero-padded), or a
+      list of `N` arrays of sizes $q_i$ (padded for you).
     - `t0`: the initial time.
     - `ts`: save times (default `num_saves` equally spaced times in $[t_0, t_1]$).
-    - `solver`: any diffrax solver (default `diffrax.Tsit5()`; the OSNR loops are
-      stiff: pass `diffrax.Kvaerno5()`).
+    - `solver`: any diffrax solver (default `diffrax.Tsit5()`, which every scenario
+      uses, the OSNR loops included: their step is set by the pilot tones, not by
+      stiffness: in `benchmarks/osnr_solver.py` `diffrax.Kvaerno5()` took as many or
+      more steps, 12-20x the run time, and was less accurate at the same tolerance;
+      keep implicit solvers for loops that are stiff).
     - `rtol`, `atol`: tolerances of the PID step-size controller.
     - `dt0`: the initial step (default: chosen by diffrax).
     - `max_steps`: the step budget.

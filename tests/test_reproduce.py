@@ -24,9 +24,15 @@ def reproduced(tmp_path_factory):
 def test_files_and_json_shape(reproduced, capsys):
     code, out = reproduced
     assert code == 0
-    for name in ("sensor_velocity_full.png", "osnr_full.png", "summary.json", "REPORT.md"):
+    for name in ("sensor_velocity_full.png", "osnr_full.png", "sensor_velocity_full.pdf",
+                 "osnr_full.pdf", "summary.json", "REPORT.md"):
         assert (out / name).stat().st_size > 1000, name
     assert (out / "sensor_velocity_full.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "osnr_full.pdf").read_bytes()[:5] == b"%PDF-"
+    from PIL import Image
+
+    with Image.open(out / "sensor_velocity_full.png") as image:  # 200 dpi
+        assert abs(image.info["dpi"][0] - 200) < 1
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"nejax_version", "scenarios"}
     assert isinstance(summary["nejax_version"], str)
@@ -51,6 +57,12 @@ def test_files_and_json_shape(reproduced, capsys):
     report = (out / "REPORT.md").read_text()
     assert "(sensor_velocity_full.png)" in report and "(osnr_full.png)" in report
     assert "FAIL" not in report
+    # Each file mapped to its figure of the paper, each image shown once, deviations
+    # listed, times labelled.
+    assert "| Fig. 9 |" in report and "| Figs. 3 and 4 |" in report
+    assert report.count("![") == 2
+    assert "## Deviations from the paper" in report and "2.6158" in report
+    assert "- Time: " in report and "compiling" in report
 
 
 def test_qualitative_results(reproduced):
@@ -82,3 +94,39 @@ def test_failing_scenario_exits_nonzero(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert "nejax reproduce: FAILED" in err and "osnr_partial: ValueError" in err
     assert "## Failures" in (tmp_path / "REPORT.md").read_text()
+
+
+_COUNT_CACHE = """
+import collections, contextlib, io, sys
+import jax
+counts = collections.Counter()
+jax.monitoring.register_event_listener(lambda event, **kw: counts.update([event]))
+from nejax._cli import main
+with contextlib.redirect_stdout(io.StringIO()):
+    code = main(sys.argv[1:])
+print(code, counts["/jax/compilation_cache/cache_misses"], counts["/jax/compilation_cache/cache_hits"])
+"""
+
+
+def test_a_second_reproduce_compiles_nothing(tmp_path):
+    # The CLI turns JAX's persistent compilation cache on: the second process finds
+    # every program of the first one there.
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NEJAX_CACHE_DIR=str(tmp_path / "cache"))
+    env.pop("NEJAX_NO_CACHE", None)
+    env.pop("EQX_ON_ERROR", None)
+    argv = ["reproduce", "--out", str(tmp_path / "out"), "--only", "sensor_velocity_full"]
+    runs = []
+    for _ in range(2):
+        proc = subprocess.run(
+            [sys.executable, "-c", _COUNT_CACHE, *argv], capture_output=True, text=True, env=env
+        )
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        runs.append([int(v) for v in proc.stdout.split()])
+    (code1, misses1, _), (code2, misses2, hits2) = runs
+    assert code1 == code2 == 0
+    assert misses1 > 0  # the first run compiled (and stored) its programs
+    assert misses2 == 0 and hits2 >= misses1

@@ -1,0 +1,821 @@
+"""`worst_case`: the initial exosystem state $w(0) \\in \\mathcal{W}$ that maximises a loss.
+
+Two paths:
+
+- **exact** (quadratic games, `loss` `"ise"` or `"itse"`): the loss is the quadratic
+  form $\\ell(w) = w^\\top M w + 2 m^\\top w + c$ of `nejax.exact_loss`, with
+  $M \\succeq 0$ (averaged over the graphs of a batch).
+    - Over a `Ball` $\\|w - w_c\\| \\le r$: with $w = w_c + u$, the trust-region problem
+      $\\max_{\\|u\\| \\le r} u^\\top M u + 2 g^\\top u$, $g = M w_c + m$, solved
+      exactly. With $M = V \\operatorname{diag}(\\mu) V^\\top$ and
+      $\\tilde g = V^\\top g$, the maximiser is $u = V \\tilde u$,
+      $\\tilde u_i = \\tilde g_i / (\\lambda - \\mu_i)$, where $\\lambda \\ge \\mu_{\\max}$
+      solves the secular equation $\\sum_i \\tilde g_i^2 / (\\lambda - \\mu_i)^2 = r^2$
+      (found by bisection on $\\log(\\lambda - \\mu_{\\max})$ to machine precision). In
+      the *hard case* ($\\tilde g$ has no component on the top eigenspace and the
+      sum stays below $r^2$ at $\\lambda = \\mu_{\\max}$) $\\lambda = \\mu_{\\max}$ and a
+      top eigenvector fills the remaining norm.
+    - Over a `Box`: a convex quadratic's maximum over a box lies at a vertex. With
+      $k$ free coordinates (live entries with `low < high`), all $2^k$ vertices are
+      enumerated when $k \\le$ `max_enumeration` (default 16, 65 536 vertices, well
+      under a second). Beyond that the result is the best vertex found by a greedy
+      one-flip ascent from several starts (the signs of $g$, of the top eigenvectors
+      of $M$ and random vertices) together with an upper **bound**: the smaller of the
+      trust-region maximum over the box's circumscribed ball and
+      $\\ell(\\text{mid}) + \\sum_{ij} |h_i M_{ij} h_j| + 2 \\sum_i |h_i g_i|$
+      ($h$ the half-widths); the result is exact only if the best vertex reaches it.
+- **ascent** (any game or loss): projected gradient ascent on the simulated loss
+  through `nejax.simulate` with an `optax` optimiser (default Adam, step 0.2 with a
+  cosine decay, in coordinates where $\\mathcal W$ is the unit box or ball), from
+  several starts (the set's centre and uniform draws from $\\mathcal W$). It reports
+  the best loss evaluated: a lower bound on the maximum, an *estimate*, with the
+  starts used.
+
+Padded entries of $w$ (beyond an agent's exosystem size) affect nothing: they are kept
+at the set's centre (a `Box`'s midpoint) and left out of every search, so a `Ball`'s
+whole radius goes to the live entries.
+"""
+
+from collections.abc import Callable
+import dataclasses
+import functools
+from typing import Optional, Union
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import _validate as check
+from ._agent import Agents
+from ._closed_loop import ClosedLoop
+from ._custom_types import Array, ArrayLike, Float, RealScalarLike
+from ._exact import (
+    _check_set,
+    _exact_loss,
+    _horizon,
+    _initial_observer,
+    CONVERGED,
+    EXACT_LOSSES,
+    initial_conditions,
+    is_quadratic,
+    NOT_FINITE,
+    NOT_HURWITZ,
+    quadratic_loss,
+    QuadraticLoss,
+    require_quadratic,
+    STATUS_REASONS,
+)
+from ._game import equilibrium_or_given, Game
+from ._graph import Graph, is_connected
+from ._sets import Ball, Box, sample_w
+from ._simulate import simulate
+from ._solution import Solution
+
+
+METHODS = ("auto", "exact", "ascent")
+_BISECTIONS = 200
+
+
+class WorstCase(eqx.Module):
+    """What `nejax.worst_case` returns.
+
+    - `exact`: `True` when `value` is the maximum of the loss over $\\mathcal W$ (to
+      rounding); `False` for an estimate (a lower bound: the loss at a point of
+      $\\mathcal W$).
+    - `w0`: the maximiser found, shape `(N, q)` (padded entries at the set's centre).
+    - `value`: the loss at `w0` (`inf` if the loop does not converge: see `reason`).
+    - `bound`: an upper bound on the maximum (equal to `value` when `exact`), or `None`
+      when none is known (the ascent path).
+    - `method`: `"trust_region"` (Ball), `"vertex_enumeration"` (small Box),
+      `"vertex_search"` (large Box: best vertex and a bound), `"projected_ascent"`,
+      or `"not_converged"` (exact path, a loop that does not converge: the loss is
+      `inf` at every $w(0)$ that excites the error, see `reason`).
+    - `reason`: the exact loss's `status` in words (`None` for the ascent path).
+    - `starts`: the starting points of the ascent, shape `(S, N, q)` (`None`
+      otherwise); `start_values`: the loss at each start; `values`: the best loss
+      reached from each start; `failures`: loss evaluations that were not finite
+      (failed solves, left out); `steps`: ascent steps per start.
+    - `num_vertices`: vertices evaluated (Box paths).
+    """
+
+    exact: bool = eqx.field(static=True)
+    w0: Float[Array, "agents q"]
+    value: Float[Array, ""]
+    bound: Optional[Float[Array, ""]]
+    method: str = eqx.field(static=True)
+    reason: Optional[str] = eqx.field(static=True, default=None)
+    starts: Optional[Array] = None
+    start_values: Optional[Array] = None
+    values: Optional[Array] = None
+    failures: Optional[int] = eqx.field(static=True, default=None)
+    steps: Optional[int] = eqx.field(static=True, default=None)
+    num_vertices: Optional[int] = eqx.field(static=True, default=None)
+
+    def __str__(self) -> str:
+        kind = "exact" if self.exact else "estimate"
+        text = f"worst case ({kind}, {self.method}): loss {float(self.value):.6g}"
+        if self.bound is not None and not self.exact:
+            text += f" <= max <= {float(self.bound):.6g}"
+        if self.starts is not None:
+            text += f" from {self.starts.shape[0]} starts x {self.steps} steps"
+        if self.reason is not None and not np.isfinite(float(self.value)):
+            text += f"; {self.reason}"
+        return text
+
+
+# --------------------------------------------------------------------------------------
+# The maximum of a quadratic over a ball: the trust-region problem.
+
+
+def ball_maximum(
+    M: Float[Array, "k k"], g: Float[Array, " k"], radius: RealScalarLike
+) -> tuple[Float[Array, " k"], Float[Array, ""]]:
+    """$\\max_{\\|u\\| \\le r} u^\\top M u + 2 g^\\top u$ for a symmetric `M`, exactly.
+
+    See this module's docstring: the eigen-decomposition of $M$ and the secular
+    equation, hard case included. Pure JAX (`jit`, `vmap`); differentiate the loss at
+    the returned maximiser (Danskin), not through this function.
+
+    **Returns:** `(u, value)`.
+    """
+    M = 0.5 * (M + M.T)
+    dtype = M.dtype
+    r = jnp.asarray(radius, dtype)
+    k = g.shape[0]
+    if k == 0:
+        return jnp.zeros(0, dtype), jnp.zeros((), dtype)
+    mu, V = jnp.linalg.eigh(M)
+    gt = V.T @ g
+    mu_max = mu[-1]
+    scale = jnp.maximum(jnp.max(jnp.abs(mu)), jnp.finfo(dtype).tiny)
+    gap = mu_max - mu  # >= 0
+    top = gap <= 1e-12 * scale
+    g_norm = jnp.linalg.norm(g)
+    safe_r = jnp.where(r > 0, r, 1.0)
+
+    def norm2(delta):  # ||u(lambda)||^2 at lambda = mu_max + delta
+        return jnp.sum(gt**2 / (gap + delta) ** 2)
+
+    # The root lies in (0, ||g|| / r]; search log(delta) between 1e-16 scale and that.
+    hi = jnp.maximum(g_norm / safe_r, 1e-300)
+    lo = jnp.minimum(jnp.maximum(1e-16 * scale, 1e-300), hi)
+    log_lo, log_hi = jnp.log(lo), jnp.log(hi)
+
+    def bisect(_, bounds):
+        a, b = bounds
+        mid = 0.5 * (a + b)
+        big = norm2(jnp.exp(mid)) > r**2
+        return jnp.where(big, mid, a), jnp.where(big, b, mid)
+
+    log_lo, log_hi = jax.lax.fori_loop(0, _BISECTIONS, bisect, (log_lo, log_hi))
+    delta = jnp.exp(log_hi)
+    hard = norm2(lo) <= r**2
+    # Easy case: u~ = g~ / (lambda - mu). Hard case: lambda = mu_max, the non-top part
+    # of g~ / (mu_max - mu), plus a top eigenvector filling the norm up to r.
+    easy_u = gt / (gap + delta)
+    rest = jnp.where(top, 0.0, gt / jnp.where(top, 1.0, gap))
+    # Fill along the top eigenvector with the largest |g~| (its sign: next to the hard
+    # case that component is tiny but not zero).
+    fill_at = jnp.argmax(jnp.where(top, jnp.abs(gt), -1.0))
+    fill = jnp.sqrt(jnp.maximum(r**2 - jnp.sum(rest**2), 0.0))
+    sign = jnp.where(gt[fill_at] < 0, -1.0, 1.0)
+    hard_u = rest + sign * fill * jax.nn.one_hot(fill_at, k, dtype=dtype)
+    ut = jnp.where(hard, hard_u, easy_u)
+    ut = jnp.where(r > 0, ut, 0.0)
+    value = jnp.sum(mu * ut**2) + 2.0 * jnp.sum(gt * ut)
+    return V @ ut, value
+
+
+# --------------------------------------------------------------------------------------
+# The maximum of a convex quadratic over a box: a vertex.
+
+
+def _sign_vectors(k: int) -> np.ndarray:
+    bits = (np.arange(2**k)[:, None] >> np.arange(k)[None, :]) & 1
+    return (2.0 * bits - 1.0).astype(float)
+
+
+def box_vertex_maximum(
+    B: Float[Array, "k k"], b: Float[Array, " k"]
+) -> tuple[Float[Array, " k"], Float[Array, ""]]:
+    """$\\max_{s \\in \\{-1, 1\\}^k} s^\\top B s + 2 b^\\top s$ by enumerating all $2^k$
+    sign vectors (in blocks of $2^{12}$, so memory stays small). Pure JAX.
+
+    **Returns:** `(s, value)`.
+    """
+    k = b.shape[0]
+    dtype = b.dtype
+    if k == 0:
+        return jnp.zeros(0, dtype), jnp.zeros((), dtype)
+    k_low = min(k, 12)
+    low = jnp.asarray(_sign_vectors(k_low), dtype)  # (2^k_low, k_low)
+    high = jnp.asarray(_sign_vectors(k - k_low), dtype)  # (2^(k - k_low), k - k_low)
+    B_ll, B_lh, B_hh = B[:k_low, :k_low], B[:k_low, k_low:], B[k_low:, k_low:]
+    b_l, b_h = b[:k_low], b[k_low:]
+    base = jnp.einsum("vi,ij,vj->v", low, B_ll, low) + 2.0 * low @ b_l
+
+    def block(carry, h):
+        best, best_j, best_h = carry
+        s_high = high[h]
+        values = (
+            base
+            + 2.0 * low @ (B_lh @ s_high)
+            + s_high @ B_hh @ s_high
+            + 2.0 * b_h @ s_high
+        )
+        j = jnp.argmax(values).astype(jnp.int32)
+        better = values[j] > best
+        return (
+            jnp.where(better, values[j], best),
+            jnp.where(better, j, best_j),
+            jnp.where(better, h, best_h),
+        ), None
+
+    init = (
+        jnp.asarray(-jnp.inf, dtype),
+        jnp.zeros((), jnp.int32),
+        jnp.zeros((), jnp.int32),
+    )
+    (value, j, h), _ = jax.lax.scan(
+        block, init, jnp.arange(high.shape[0], dtype=jnp.int32)
+    )
+    return jnp.concatenate([low[j], high[h]]), value
+
+
+def box_vertex_search(
+    B: Float[Array, "k k"], b: Float[Array, " k"], starts: Float[Array, "S k"]
+) -> tuple[Float[Array, " k"], Float[Array, ""]]:
+    """A local maximum of $s^\\top B s + 2 b^\\top s$ over sign vectors from each start:
+    flip the coordinate that gains most, $\\Delta_i = 4 B_{ii} - 4 s_i ((B s)_i + b_i)$,
+    until no flip gains. Pure JAX. **Returns:** the best `(s, value)` over the starts."""
+    k = b.shape[0]
+    tol = 1e-13 * (1.0 + jnp.sum(jnp.abs(B)) + jnp.sum(jnp.abs(b)))
+    diag = jnp.diag(B)
+
+    def ascend(s):
+        def cond(carry):
+            s, it = carry
+            gains = 4.0 * diag - 4.0 * s * (B @ s + b)
+            return (jnp.max(gains) > tol) & (it < 50 * k + 100)
+
+        def body(carry):
+            s, it = carry
+            gains = 4.0 * diag - 4.0 * s * (B @ s + b)
+            i = jnp.argmax(gains)
+            return s.at[i].multiply(-1.0), it + 1
+
+        s, _ = jax.lax.while_loop(cond, body, (s, 0))
+        return s, s @ B @ s + 2.0 * b @ s
+
+    ss, values = jax.vmap(ascend)(starts)
+    j = jnp.argmax(values)
+    return ss[j], values[j]
+
+
+# --------------------------------------------------------------------------------------
+# The exact path.
+
+
+def _combined(batch: QuadraticLoss) -> QuadraticLoss:
+    """The mean of a batch of quadratic forms (over graphs): the mean loss."""
+    status = batch.status
+    worst = jnp.where(
+        jnp.any(status == NOT_FINITE),
+        NOT_FINITE,
+        jnp.where(jnp.any(status == NOT_HURWITZ), NOT_HURWITZ, jnp.max(status)),
+    )
+    return QuadraticLoss(
+        M=jnp.mean(batch.M, axis=0),
+        m=jnp.mean(batch.m, axis=0),
+        c=jnp.mean(batch.c, axis=0),
+        status=worst,
+        live=batch.live[0],
+        x_star=batch.x_star[0],
+        t1=None if batch.t1 is None else batch.t1[0],
+        loss=batch.loss,
+    )
+
+
+def _mean_quadratic_loss(game, agents, graphs, initial, horizon, itse):
+    """The exact loss, averaged over a `Graph.stack` batch (one graph: the same
+    compiled function as `nejax.exact_loss`)."""
+    if graphs is None or graphs.adjacency.ndim == 2:
+        return _exact_loss(game, agents, graphs, initial, horizon, itse)
+    return _batched_quadratic_loss(game, agents, graphs, initial, horizon, itse)
+
+
+@eqx.filter_jit
+def _batched_quadratic_loss(game, agents, graphs, initial, horizon, itse):
+    def one(graph):
+        return quadratic_loss(game, agents, graph, loss=itse, t1=horizon, **initial)
+
+    return _combined(jax.vmap(one)(graphs))
+
+
+def _quadratic_maximum(
+    quad: QuadraticLoss, W, live: np.ndarray, max_enumeration: int, key
+):
+    """`(w0, value, bound, method, num_vertices, exact)` for a quadratic loss."""
+    shape = live.shape
+    idx = np.flatnonzero(live.reshape(-1))
+    M = np.asarray(quad.M).reshape(live.size, live.size)[np.ix_(idx, idx)]
+    m = np.asarray(quad.m).reshape(-1)[idx]
+    M = jnp.asarray(M)
+    m = jnp.asarray(m)
+    if isinstance(W, Ball):
+        center = jnp.broadcast_to(W.center, shape)
+        c_live = center.reshape(-1)[idx]
+        g = M @ c_live + m
+        u, _ = _ball_maximum_jit(M, g, W.radius)
+        w = center.reshape(-1).at[idx].add(u).reshape(shape)
+        value = quad(w)
+        return w, value, value, "trust_region", None, True
+    low = jnp.broadcast_to(W.low, shape).reshape(-1)
+    high = jnp.broadcast_to(W.high, shape).reshape(-1)
+    mid = 0.5 * (low + high)
+    half = 0.5 * (high - low)
+    free = idx[np.asarray(half)[idx] > 0]
+    # The positions of the free entries among the live ones.
+    pos = np.searchsorted(idx, free)
+    g = (M @ mid[idx] + m)[pos]
+    h = half[free]
+    B = M[np.ix_(pos, pos)] * h[:, None] * h[None, :]
+    b = h * g
+    k = len(free)
+
+    def at(s):
+        return mid.at[free].add(h * s).reshape(shape)
+
+    if k <= max_enumeration:
+        s, _ = _box_vertex_maximum_jit(B, b)
+        w = at(s)
+        value = quad(w)
+        return w, value, value, "vertex_enumeration", 2**k, True
+    starts = [jnp.where(b >= 0, 1.0, -1.0)]
+    _, vecs = jnp.linalg.eigh(0.5 * (B + B.T))
+    for j in range(1, min(3, k) + 1):
+        v = jnp.where(vecs[:, -j] >= 0, 1.0, -1.0)
+        starts += [v, -v]
+    random = jnp.where(jax.random.bernoulli(key, 0.5, (32, k)), 1.0, -1.0)
+    starts = jnp.concatenate([jnp.stack(starts), random.astype(B.dtype)])
+    s, _ = _box_vertex_search_jit(B, b, starts)
+    w = at(s)
+    value = quad(w)
+    base = quad(mid.reshape(shape))
+    _, ball = _ball_maximum_jit(B, b, jnp.sqrt(float(k)))
+    absolute = jnp.sum(jnp.abs(B)) + 2.0 * jnp.sum(jnp.abs(b))
+    bound = base + jnp.minimum(ball, absolute)
+    exact = bool(float(bound - value) <= 1e-12 * max(1.0, abs(float(bound))))
+    return (
+        w,
+        value,
+        jnp.maximum(bound, value),
+        "vertex_search",
+        int(starts.shape[0]),
+        exact,
+    )
+
+
+_ball_maximum_jit = jax.jit(ball_maximum)
+_box_vertex_maximum_jit = jax.jit(box_vertex_maximum)
+_box_vertex_search_jit = jax.jit(box_vertex_search)
+
+
+# --------------------------------------------------------------------------------------
+# The ascent path.
+
+
+def _loss_function(loss) -> Callable[[Solution], Array]:
+    # Imported here: `_tune` will use `worst_case` for robust tuning.
+    from ._tune import LOSSES
+
+    if callable(loss):
+        return loss
+    if isinstance(loss, str) and loss in LOSSES:
+        return LOSSES[loss]
+    raise ValueError(
+        f"`loss` must be one of {sorted(LOSSES)} or a callable `loss(solution) -> "
+        f"scalar` for the ascent path, got {loss!r} ('itse' is exact-only: quadratic "
+        "games)."
+    )
+
+
+def _unit_map(W, live: np.ndarray):
+    """`(to_w, project, to_u)`: $w = $ `to_w(u)` with `u` in the unit box / ball on
+    the live (and, for a box, free) entries; `project` maps `u` into it and `to_u`
+    inverts `to_w`."""
+    shape = live.shape
+    mask = jnp.asarray(live)
+    if isinstance(W, Ball):
+        center = jnp.broadcast_to(W.center, shape)
+
+        def to_w(u):
+            return center + W.radius * jnp.where(mask, u, 0.0)
+
+        def project(u):
+            u = jnp.where(mask, u, 0.0)
+            return u / jnp.maximum(1.0, jnp.sqrt(jnp.sum(u**2)))
+
+        def to_u(w):
+            return jnp.where(
+                mask, (w - center) / jnp.where(W.radius > 0, W.radius, 1.0), 0.0
+            )
+
+        return to_w, project, to_u
+    low, high = jnp.broadcast_to(W.low, shape), jnp.broadcast_to(W.high, shape)
+    mid, half = 0.5 * (low + high), 0.5 * (high - low)
+    free = mask & (half > 0)
+
+    def to_w(u):
+        return mid + half * jnp.where(free, u, 0.0)
+
+    def project(u):
+        return jnp.clip(jnp.where(free, u, 0.0), -1.0, 1.0)
+
+    def to_u(w):
+        return jnp.where(free, (w - mid) / jnp.where(half > 0, half, 1.0), 0.0)
+
+    return to_w, project, to_u
+
+
+def _batch_of_graphs(graphs):
+    if graphs is not None and graphs.adjacency.ndim == 2:
+        return jax.tree_util.tree_map(lambda x: x[None], graphs)
+    return graphs
+
+
+def _objective(u, game, agents, W, live, graph_batch, loss_fn, options):
+    """The simulated loss at $w = $ `to_w(u)` (mean over the graphs), NaN on failure."""
+    to_w, _, _ = _unit_map(W, live)
+    w0 = to_w(u)
+
+    def one(graph):
+        sol = simulate(game, agents, graph=graph, w0=w0, throw=False, **options)
+        value = jnp.asarray(loss_fn(sol))
+        return jnp.where(sol.succeeded, value, jnp.nan)
+
+    if graph_batch is None:
+        return one(None)
+    return jnp.mean(jax.vmap(one)(graph_batch))
+
+
+@eqx.filter_jit
+def _ascent_step(
+    u, state, game, agents, W, live, graph_batch, loss_fn, options, optimizer
+):
+    """One projected ascent step from every start: `(values at u, next u, state)`."""
+    live = np.asarray(live)
+    _, project, _ = _unit_map(W, live)
+
+    def objective(ui):
+        return _objective(ui, game, agents, W, live, graph_batch, loss_fn, options)
+
+    def value_and_grad(ui):
+        if isinstance(options["adjoint"], diffrax.ForwardMode):
+            # One tangent per entry of w(0): `jacfwd`, the value as its aux output.
+            grad, value = jax.jacfwd(lambda v: (objective(v),) * 2, has_aux=True)(ui)
+            return value, grad
+        return jax.value_and_grad(objective)(ui)
+
+    values, grads = jax.vmap(value_and_grad)(u)
+    ok = jnp.isfinite(values)[:, None, None] & jnp.all(
+        jnp.isfinite(grads), axis=(1, 2), keepdims=True
+    )
+    # Ascent: the optimiser minimises -loss; non-finite elements take no step.
+    updates, state = jax.vmap(optimizer.update)(jnp.where(ok, -grads, 0.0), state, u)
+    return values, jax.vmap(project)(optax.apply_updates(u, updates)), state
+
+
+def _ascent(
+    game, agents, W, live, graphs, loss_fn, options, key, num_starts, steps, optimizer
+):
+    shape = live.shape
+    to_w, project, to_u = _unit_map(W, live)
+    draws = sample_w(W, key, num_starts - 1, shape)
+    starts = jnp.concatenate([to_w(jnp.zeros(shape))[None], draws])
+    u0 = jax.vmap(lambda w: project(to_u(w)))(starts)
+    starts = jax.vmap(to_w)(u0)
+    graph_batch = _batch_of_graphs(graphs)
+    live_key = tuple(map(tuple, live.tolist()))  # hashable: static under `filter_jit`
+    state = jax.vmap(optimizer.init)(u0)
+    u = u0
+    best = np.full(num_starts, -np.inf)
+    best_u = np.asarray(u0)
+    first, failures = None, 0
+    for _ in range(steps + 1):
+        values, u_next, state = _ascent_step(
+            u,
+            state,
+            game,
+            agents,
+            W,
+            live_key,
+            graph_batch,
+            loss_fn,
+            options,
+            optimizer,
+        )
+        values = np.asarray(values)
+        first = values.copy() if first is None else first
+        finite = np.isfinite(values)
+        failures += int(np.sum(~finite))
+        better = finite & (values > best)
+        best = np.where(better, values, best)
+        best_u = np.where(better[:, None, None], np.asarray(u), best_u)
+        u = u_next
+    j = int(np.argmax(best))
+    return to_w(jnp.asarray(best_u[j])), best[j], starts, first, best, failures
+
+
+# --------------------------------------------------------------------------------------
+# The entry point.
+
+
+def worst_case(
+    game: Game,
+    agents: Agents,
+    W: Union[Box, Ball],
+    *,
+    loss: Union[str, Callable[[Solution], Array]] = "ise",
+    graphs: Optional[Graph] = None,
+    key: Optional[Array] = None,
+    method: str = "auto",
+    t1: Optional[RealScalarLike] = None,
+    x0: Optional[ArrayLike] = None,
+    v0: Optional[ArrayLike] = None,
+    xi0: Union[None, str, ArrayLike] = None,
+    estimates0: Optional[ArrayLike] = None,
+    max_enumeration: int = 16,
+    num_starts: int = 8,
+    steps: int = 50,
+    optimizer: Optional[optax.GradientTransformation] = None,
+    num_saves: int = 201,
+    solver: Optional[diffrax.AbstractSolver] = None,
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+    dt0: Optional[float] = None,
+    max_steps: int = 20_000,
+    x_star: Optional[ArrayLike] = None,
+    divergence_bound: Optional[float] = None,
+    adjoint: Optional[diffrax.AbstractAdjoint] = None,
+) -> WorstCase:
+    """The initial exosystem state $w(0) \\in$ `W` that maximises a loss.
+
+    See this module's docstring for the two paths: exact for quadratic games (the
+    trust-region problem over a `Ball`, vertex enumeration over a small `Box`, a
+    bound and the best vertex found over a large one), projected gradient ascent
+    through `nejax.simulate` otherwise.
+
+    **Arguments:**
+
+    - `game`, `agents`: the closed loop.
+    - `W`: a `nejax.Box` or `nejax.Ball` of $w(0)$ (shape `(N, q)`).
+    - `loss`: `"ise"` or `"itse"` (exact for quadratic games; the ascent path takes
+      `"ise"`, `"itae"`, `"terminal"` or a callable `loss(solution) -> scalar`, as
+      `nejax.tune`).
+    - `graphs`: `None` (full information), a `Graph`, or a `Graph.stack` batch: the
+      loss is then the mean over the batch, as `nejax.tune` averages it.
+    - `key`: PRNG key of the random starts (default `jax.random.key(0)`).
+    - `method`: `"auto"` (exact when the game is quadratic and `loss` is `"ise"` or
+      `"itse"`, else ascent), `"exact"` or `"ascent"`.
+    - `t1`: the horizon: `None` is $[0, \\infty)$ on the exact path; the ascent path
+      simulates $[0, t_1]$ and needs it.
+    - `x0`, `v0`, `xi0` (`None`, an array or `"zero_estimate"`), `estimates0`: the
+      initial conditions, as `nejax.exact_loss` / `nejax.simulate`.
+    - `max_enumeration`: the largest number of free Box coordinates whose $2^k$
+      vertices are enumerated (exact path).
+    - `num_starts`, `steps`, `optimizer`: the ascent: starts (the set's centre, then
+      uniform draws from `W`), steps per start, and any `optax.GradientTransformation`
+      (default Adam with a step of 0.2 decaying to 0 over `steps` by a cosine
+      schedule), in coordinates where `W` is the unit box or ball. Every iterate is
+      projected back into `W` before it is evaluated.
+    - `num_saves`, `solver`, `rtol`, `atol`, `dt0`, `max_steps`, `x_star`,
+      `divergence_bound`: passed to `nejax.simulate` on the ascent path (the solve
+      uses `throw=False`; a failed solve is a failure, not a maximum).
+      `divergence_bound` is off by default, as in `nejax.tune` (its events make the
+      gradient slower to compile); for a cost that is NaN outside its domain (the
+      OSNR game) pass a small `dt0`, as for `nejax.tune`.
+    - `adjoint`: how the ascent differentiates the solve: default
+      `diffrax.ForwardMode()` (`jax.jacfwd`, one tangent per entry of $w(0)$: with
+      $N q$ small it compiles in about 40 % of the time of reverse mode, measured on
+      the OSNR game with $N q = 30$, and runs about 4 times slower per step); any
+      other diffrax adjoint, e.g. `diffrax.RecursiveCheckpointAdjoint()`, uses
+      reverse mode (`jax.grad`), better for large $N q$.
+
+    **Returns:** a `WorstCase`, saying whether it is exact.
+    """
+    if not isinstance(W, (Box, Ball)):
+        _check_set(W, "W", "the worst case")
+    method = check.choice("method", method, METHODS)
+    n_a = game.num_agents if isinstance(game, Game) else None
+    ClosedLoop(game, agents)  # the types and sizes of game and agents
+    agents = agents.broadcast(n_a)
+    graphs = _graph_batch(graphs, n_a)
+    key = jax.random.key(0) if key is None else key
+    check.prng_key("key", key)
+    shape = (n_a, agents.exosystem_size)
+    live = np.arange(shape[1])[None, :] < np.asarray(agents.exosystem_sizes)[:, None]
+    _check_shape(W, shape)
+
+    exact_ok = isinstance(loss, str) and loss in EXACT_LOSSES
+    if method == "exact":
+        if not exact_ok:
+            raise ValueError(
+                f"`method='exact'` needs `loss` 'ise' or 'itse', got {loss!r}; use "
+                "`method='ascent'` (with `t1`) for other losses."
+            )
+        require_quadratic(game, "`worst_case(method='exact')`")
+        use_exact = True
+    elif method == "ascent":
+        use_exact = False
+    else:
+        use_exact = exact_ok and (check.is_traced(game) or is_quadratic(game))
+
+    if use_exact:
+        max_enumeration = check.integer("max_enumeration", max_enumeration, minimum=0)
+        if max_enumeration > 30:
+            raise ValueError(
+                f"`max_enumeration` must be at most 30 (2^30 vertices), got "
+                f"{max_enumeration}; larger boxes get a bound and the best vertex found."
+            )
+        options = initial_conditions(
+            game, agents, graphs is not None, x0, v0, xi0, estimates0
+        )
+        horizon = _horizon(t1)
+        quad = _mean_quadratic_loss(
+            game, agents, graphs, options, horizon, jnp.asarray(loss == "itse")
+        )
+        quad = dataclasses.replace(quad, loss=loss)
+        status = int(quad.status)
+        if status != CONVERGED:
+            # Not converging: the loss is infinite wherever w(0) excites the error.
+            w, value = _not_converged(quad, W, shape, live)
+            return WorstCase(
+                exact=True,
+                w0=w,
+                value=value,
+                bound=value,
+                method="not_converged",
+                reason=STATUS_REASONS[status],
+            )
+        w, value, bound, name, nv, exact = _quadratic_maximum(
+            quad, W, live, max_enumeration, key
+        )
+        return WorstCase(
+            exact=exact,
+            w0=w,
+            value=value,
+            bound=bound,
+            method=name,
+            reason=STATUS_REASONS[status],
+            num_vertices=nv,
+        )
+
+    if t1 is None:
+        raise ValueError(
+            "`t1` is required for the ascent path (it simulates on [0, t1]); pass e.g. "
+            "`t1=10.0`, or use a quadratic game with loss 'ise'/'itse' for the exact, "
+            "infinite-horizon worst case."
+        )
+    t1 = check.positive("t1", t1)
+    rtol, atol = check.tolerances(rtol, atol)
+    num_starts = check.integer("num_starts", num_starts, minimum=1)
+    steps = check.integer("steps", steps, minimum=0)
+    if optimizer is None:
+        optimizer = _default_optimizer(steps)
+    if not isinstance(optimizer, optax.GradientTransformation):
+        raise TypeError(
+            "`optimizer` must be an `optax.GradientTransformation` (e.g. "
+            f"`optax.adam(0.1)`), got {type(optimizer).__name__}."
+        )
+    loss_fn = _loss_function(loss)
+    xi0_opt = xi0
+    if isinstance(xi0, str):
+        _initial_observer(xi0)
+        loop = ClosedLoop(game, agents)
+        xi0_opt = (
+            loop.observer_error(loop.initial_state(x0, v0=v0))
+            if loop.agents.internal_model
+            else None
+        )
+    x_star = equilibrium_or_given(game, x_star, jnp.result_type(float))
+    options = dict(
+        t1=t1,
+        x0=_array(x0),
+        v0=_array(v0),
+        xi0=_array(xi0_opt),
+        estimates0=_array(estimates0),
+        num_saves=check.integer("num_saves", num_saves, minimum=2),
+        solver=check.solver(solver),
+        rtol=rtol,
+        atol=atol,
+        dt0=check.optional_positive("dt0", dt0),
+        max_steps=check.integer("max_steps", max_steps, minimum=1),
+        x_star=x_star,
+        divergence_bound=check.optional_positive("divergence_bound", divergence_bound),
+        adjoint=diffrax.ForwardMode() if adjoint is None else check.adjoint(adjoint),
+    )
+    w, value, starts, start_values, values, failures = _ascent(
+        game,
+        agents,
+        W,
+        live,
+        graphs,
+        loss_fn,
+        options,
+        key,
+        num_starts,
+        steps,
+        optimizer,
+    )
+    return WorstCase(
+        exact=False,
+        w0=w,
+        value=jnp.asarray(value),
+        bound=None,
+        method="projected_ascent",
+        starts=starts,
+        start_values=jnp.asarray(start_values),
+        values=jnp.asarray(values),
+        failures=failures,
+        steps=steps,
+    )
+
+
+@functools.lru_cache(maxsize=16)
+def _default_optimizer(steps: int) -> optax.GradientTransformation:
+    """`optax.adam` with a cosine decay from 0.2 over `steps` (one object per `steps`,
+    so that repeated calls share a compilation)."""
+    return optax.adam(optax.cosine_decay_schedule(0.2, max(steps, 1)))
+
+
+def _not_converged(quad: QuadraticLoss, W, shape, live):
+    """A maximiser when the loss is `inf` wherever $w(0)$ excites the error: any point
+    of `W` with a non-zero live entry (or the only point, the centre)."""
+    if isinstance(W, Ball):
+        center = jnp.broadcast_to(W.center, shape)
+        direction = jnp.where(jnp.asarray(live), 1.0, 0.0)
+        direction = direction / jnp.maximum(jnp.sqrt(jnp.sum(direction**2)), 1.0)
+        candidates = [center + W.radius * direction, center - W.radius * direction]
+    else:
+        low, high = jnp.broadcast_to(W.low, shape), jnp.broadcast_to(W.high, shape)
+        mid = 0.5 * (low + high)
+        candidates = [
+            jnp.where(jnp.asarray(live), high, mid),
+            jnp.where(jnp.asarray(live), low, mid),
+        ]
+    values = [quad(w) for w in candidates]
+    j = int(np.argmax([float(v) for v in values]))
+    return candidates[j], values[j]
+
+
+def _array(value):
+    if value is None or isinstance(value, str) or check.is_traced(value):
+        return value
+    return jnp.asarray(value, jnp.result_type(float))
+
+
+def _graph_batch(graphs, n_agents: int) -> Optional[Graph]:
+    if graphs is None:
+        return None
+    if not isinstance(graphs, Graph):
+        raise TypeError(
+            "`graphs` must be None, a `nejax.Graph` or a `Graph.stack` batch, got "
+            f"{type(graphs).__name__}."
+        )
+    if graphs.num_nodes != n_agents:
+        raise ValueError(
+            f"`graphs` have {graphs.num_nodes} nodes but the game has {n_agents} agents; "
+            "use graphs with one node per agent."
+        )
+    adjacency = graphs.adjacency
+    if not check.is_traced(adjacency):
+        batch = np.asarray(adjacency).reshape((-1,) + adjacency.shape[-2:])
+        for k, a in enumerate(batch):
+            if not is_connected(Graph(a)):
+                which = "`graphs`" if adjacency.ndim == 2 else f"`graphs`: graph {k}"
+                raise ValueError(
+                    f"{which} is disconnected: partial information needs a connected "
+                    "communication graph; add edges or use full information "
+                    "(`graphs=None`)."
+                )
+    return graphs
+
+
+def _check_shape(W, shape) -> None:
+    arrays = (W.center,) if isinstance(W, Ball) else (W.low, W.high)
+    for a in arrays:
+        try:
+            ok = np.broadcast_shapes(np.shape(a), shape) == shape
+        except ValueError:
+            ok = False
+        if not ok:
+            name = "center" if isinstance(W, Ball) else "low` / `high"
+            raise ValueError(
+                f"`W`: its `{name}` of shape {np.shape(a)} does not broadcast to the "
+                f"exosystem-state shape (N, q) = {shape}; give one bound per entry of "
+                "w(0) or a scalar."
+            )
