@@ -20,7 +20,7 @@ from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._game import cost_values, equilibrium_or_given, Game, nash_equilibrium
 from ._graph import Graph, is_connected
 from ._montecarlo_result import MonteCarloResult
-from ._progress import Stopwatch
+from ._progress import progress_bar, Stopwatch
 from ._sets import Ball, Box, RandomGraphs, sample_w
 from ._sharding import gather_chunks, num_local_devices, owned_chunks, process_layout
 from ._strategies import (
@@ -166,14 +166,12 @@ def montecarlo(
     checkpoint_dir = None if checkpoint is None else prepare_folder(checkpoint, "checkpoint")
 
     # Everything above is a host-side check; from here on, things are traced.
-    from tqdm.auto import tqdm
-
     proc, nproc = process_layout()
     show = progress and proc == 0
     # The bar exists from here, so that its clock includes the Nash equilibrium and
     # the compilation.
-    bar = tqdm(total=n, unit="traj", disable=not show, desc="montecarlo")
-    watch = Stopwatch("nejax.montecarlo", "a chunk", enabled=show, write=tqdm.write)
+    bar = progress_bar(total=n, unit="traj", desc="montecarlo", enabled=show)
+    watch = Stopwatch("nejax.montecarlo", "a chunk", enabled=show, write=bar.write)
     try:
         with watch:
             problem, rep_loop, chunk_size = _problem(

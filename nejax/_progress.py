@@ -123,3 +123,32 @@ def compile_in_background(function, *args, **kwargs) -> threading.Thread:
     thread = threading.Thread(target=work, name="nejax-compile", daemon=True)
     thread.start()
     return thread
+
+
+class _NoBar:
+    """What `progress_bar` returns when it is off: every method does nothing."""
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def set_description(self, *args, **kwargs) -> None:
+        pass
+
+    def set_postfix(self, *args, **kwargs) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def write(self, text: str) -> None:
+        print(text, file=sys.stderr, flush=True)
+
+
+def progress_bar(*, total: int, desc: str, enabled: bool, **kwargs):
+    """A tqdm bar, or a silent stand-in when `enabled` is false (tqdm is then not even
+    imported: in a notebook its import alone prints a warning without ipywidgets)."""
+    if not enabled:
+        return _NoBar()
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, **kwargs)

@@ -40,7 +40,7 @@ from ._custom_types import Array, ArrayLike, Float, Int
 from ._disturbance import Exosystem, observer_gain
 from ._game import equilibrium_or_given, Game
 from ._graph import Graph, is_connected
-from ._progress import announce_compilation, Stopwatch
+from ._progress import announce_compilation, progress_bar, Stopwatch
 from ._simulate import simulate
 from ._solution import Solution
 
@@ -421,6 +421,8 @@ class TuneResult(eqx.Module):
 
     @property
     def improvement(self) -> Array:
+        """$1 - $ `validation_after / validation_before`: the fraction by which the
+        held-out loss fell (negative if it rose)."""
         return 1.0 - self.validation_after / self.validation_before
 
 
@@ -558,17 +560,15 @@ def tune(
         x_star,
         divergence_bound,
     )
-    from tqdm.auto import tqdm
-
     start = time.perf_counter()
     # The bar exists from here, so that its clock includes the Nash equilibrium, the
     # first validation and the compilation.
-    bar = tqdm(total=steps, desc="tune", disable=not progress, mininterval=2.0)
+    bar = progress_bar(total=steps, desc="tune", enabled=progress, mininterval=2.0)
     watch = Stopwatch(
         "nejax.tune",
         "the loss and its gradient through the closed loop",
         enabled=progress,
-        write=tqdm.write,
+        write=bar.write,
     )
     try:
         with watch:
