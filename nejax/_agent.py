@@ -249,10 +249,12 @@ class Agents(eqx.Module):
 
     @property
     def max_order(self) -> int:
+        """$\\max_i r_i$, the largest integrator order."""
         return max(self.orders)
 
     @property
     def exosystem_size(self) -> int:
+        """$q = \\max_i q_i$, the padded exosystem-state size (the columns of `w0`)."""
         return self.S.shape[-1]
 
     def exosystem(self, i: int) -> Optional[Exosystem]:

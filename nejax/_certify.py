@@ -65,6 +65,8 @@ class AgentCheck(eqx.Module):
 
     @property
     def ok(self) -> bool:
+        """Every check of this agent passed (the observer ones only with a
+        disturbance)."""
         observer = not self.has_disturbance or bool(
             self.observable and self.marginally_stable and self.observer_hurwitz
         )
@@ -139,10 +141,13 @@ class Certificate(eqx.Module):
 
     @property
     def rate(self) -> float:
+        """$-$`abscissa`: the local exponential convergence rate."""
         return -self.abscissa
 
     @property
     def verdict(self) -> str:
+        """The exact test's conclusion in words: converges (globally or locally, at
+        which rate), marginal, or diverges."""
         a = self.abscissa
         if abs(a) <= _MARGINAL_TOL:
             return f"not exponentially stable: the spectral abscissa is {a:.3g} (marginal)."

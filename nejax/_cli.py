@@ -18,7 +18,7 @@ from ._scenario_names import NAMES
 EXAMPLES = {
     "nejax": """examples:
   nejax reproduce                      the paper's Section VI into results/
-  nejax montecarlo osnr_full -n 500    500 disturbances w(0) around the scenario's
+  nejax montecarlo osnr_full -n 500    500 disturbances w(0) around the scenario's w0
   nejax tune sensor_force_partial      tune observer and prediction gains
   nejax info                           versions, devices and the compilation cache""",
     "reproduce": """examples:
@@ -37,8 +37,22 @@ EXAMPLES = {
 }
 
 
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults shown in the help, and examples kept as written."""
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Examples kept as written; a default shown when there is one to show (not for
+    flags, nor when the help text already says what happens without the option)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            default is None
+            or default is False
+            or default == argparse.SUPPRESS
+            or "default" in text
+            or action.option_strings == []
+        ):
+            return text
+        return f"{text} (default: {default})"
 
 
 # Argument types: each raises `argparse.ArgumentTypeError`, which argparse reports as
@@ -114,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the `nejax` command."""
     parser = argparse.ArgumentParser(
         prog="nejax",
-        description="Nash-equilibrium seeking with disturbance rejection (Romano & "
+        description="Nash-equilibrium seeking with disturbance rejection (Romano &\n"
         "Pavel): reproduce the paper, run Monte-Carlo batches, tune gains.",
         epilog=EXAMPLES["nejax"],
         formatter_class=_Formatter,
@@ -208,7 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--t1",
         type=positive_float,
         default=None,
-        help="tuning horizon (default: per scenario, see nejax._tune_cli)",
+        help="tuning horizon (default: 6 or 10 for the sensor network in full "
+        "information, order 1 or 2; 20 in partial; 2 and 10 for OSNR full and partial)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

@@ -116,6 +116,7 @@ class ClosedLoop(eqx.Module):
 
     @property
     def partial_information(self) -> bool:
+        """Whether the loop has a communication graph (agents keep estimates)."""
         return self.graph is not None
 
     # Static per-agent structure, from the orders (numpy, built at trace time).

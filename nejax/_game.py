@@ -184,16 +184,20 @@ class Game(eqx.Module):
 
     @property
     def max_action_size(self) -> int:
+        """$\\max_i n_i$, the padded action size of `LoopState`."""
         return max(self.action_sizes)
 
     @property
     def profile_shape(self) -> tuple[int, ...]:
+        """The shape of an action profile: `(N, dim)` for a vectorised cost, `(n,)`
+        otherwise."""
         if self.vectorised:
             return (self.num_agents, self.action_sizes[0])
         return (self.num_actions,)
 
     @property
     def offsets(self) -> tuple[int, ...]:
+        """$o_i$, where agent `i`'s block starts in the flat `(n,)` profile."""
         return tuple(int(o) for o in np.cumsum((0,) + self.action_sizes[:-1]))
 
     # Layout helpers: a flat profile (n,) <-> padded per-agent actions (N, max size).
@@ -312,9 +316,17 @@ def _as_arrays(params: Any) -> Any:
     return jax.tree_util.tree_map(leaf, params)
 
 
-def as_profile(game: Game, name: str, value: ArrayLike) -> np.ndarray:
-    """`value` as a numpy array of the game's profile shape; a per-agent list of
-    actions (sizes $n_i$) is stacked or concatenated into it."""
+def as_profile(game: Game, name: str, value: ArrayLike, *, finite: bool = False):
+    """`value` as a numpy array of the game's profile shape (a traced value is only
+    checked for its shape); a per-agent list of actions (sizes $n_i$) is stacked or
+    concatenated into it. With `finite`, NaN and inf are refused."""
+    if check.is_traced(value):
+        if jnp.shape(value) != game.profile_shape:
+            raise ValueError(
+                f"`{name}` must have the game's profile shape {game.profile_shape}, got "
+                f"{jnp.shape(value)}."
+            )
+        return value
     if isinstance(value, (list, tuple)) and len(value) == game.num_agents:
         try:
             parts = [np.asarray(v, dtype=float).reshape(-1) for v in value]
@@ -336,7 +348,7 @@ def as_profile(game: Game, name: str, value: ArrayLike) -> np.ndarray:
             f"a list of {game.num_agents} actions of sizes {list(game.action_sizes)}), "
             f"got shape {array.shape}."
         )
-    return array
+    return check.finite_array(name, array) if finite else array
 
 
 def own_gradients(game: Game, stacked: Stacked) -> PaddedActions:
@@ -451,16 +463,9 @@ def nash_equilibrium(
     max_steps = check.integer("max_steps", max_steps, minimum=1)
     dtype = jnp.result_type(float)
     if x0 is None:
-        x0 = jnp.zeros(game.profile_shape, dtype)
-    elif check.is_traced(x0):
-        x0 = jnp.asarray(x0, dtype)
-        if x0.shape != game.profile_shape:
-            raise ValueError(
-                f"`x0` must have the game's profile shape {game.profile_shape}, got "
-                f"{x0.shape}."
-            )
+        x0 = check.to_device(np.zeros(game.profile_shape), dtype)
     else:
-        x0 = jnp.asarray(check.finite_array("x0", as_profile(game, "x0", x0)), dtype)
+        x0 = check.to_device(as_profile(game, "x0", x0, finite=True), dtype)
     if tol is None:
         tol = max(1e3 * atol, 1e-6 if dtype == jnp.float32 else 0.0)
     tol = check.positive("tol", tol)
@@ -620,16 +625,7 @@ def equilibrium_or_given(game: Game, x_star: Optional[ArrayLike], dtype) -> Arra
     """`x_star` checked against the game's profile shape, or the NE when it is `None`."""
     if x_star is None:
         return nash_equilibrium(game)
-    if check.is_traced(x_star):
-        x_star = jnp.asarray(x_star, dtype)
-        if x_star.shape != game.profile_shape:
-            raise ValueError(
-                f"`x_star` must have the game's profile shape {game.profile_shape}, got "
-                f"{x_star.shape}."
-            )
-        return x_star
-    x_star = check.finite_array("x_star", as_profile(game, "x_star", x_star))
-    return jnp.asarray(x_star, dtype)
+    return check.to_device(as_profile(game, "x_star", x_star, finite=True), dtype)
 
 
 def cost_values(game: Game, x: Profile) -> Array:

@@ -68,22 +68,27 @@ class Graph(eqx.Module):
 
     @property
     def num_nodes(self) -> int:
+        """`N`, the number of nodes (agents)."""
         return self.adjacency.shape[-1]
 
     @property
     def weights(self) -> Float[Array, " edges"]:
+        """The weights $a_{ij}$ of the edge list `(senders, receivers)`."""
         return self.adjacency[self.senders, self.receivers]
 
     @property
     def laplacian(self) -> Float[Array, "nodes nodes"]:
+        """$L = \\mathrm{diag}(A 1) - A$ (see `laplacian`)."""
         return laplacian(self)
 
     @property
     def lambda2(self) -> Float[Array, ""]:
+        """$\\lambda_2(L)$, the algebraic connectivity (`algebraic_connectivity`)."""
         return algebraic_connectivity(self)
 
     @property
     def is_connected(self) -> bool:
+        """Whether the graph is connected (see `is_connected`)."""
         return is_connected(self)
 
     @classmethod

@@ -7,6 +7,7 @@ $\\bar A = [[A, c], [0, 0]]$ the trajectory is exactly $z(t) = e^{\\bar A t} z(0
 """
 
 from collections.abc import Callable
+import functools
 
 import equinox as eqx
 import jax
@@ -41,7 +42,7 @@ def affine_parts(f: Callable[[Array], Array], y: Array) -> tuple[Array, Array]:
 
 
 def augmented_matrix(loop: ClosedLoop, template: LoopState) -> Float[Array, "d+1 d+1"]:
-    """$\bar A = [[A, c], [0, 0]]$ with $f(y) = A y + c$ (for an affine closed loop)."""
+    """$\\bar A = [[A, c], [0, 0]]$ with $f(y) = A y + c$ (for an affine closed loop)."""
     f, y, _ = flat_vector_field(loop, template)
     A, c = affine_parts(f, y)
     d = y.shape[0]
@@ -92,14 +93,7 @@ def propagate(
     return Ms
 
 
-def expm(A: Float[Array, "d d"], *, degree: int = 18) -> Float[Array, "d d"]:
-    """$e^A$ by scaling and squaring with a degree-18 Taylor polynomial.
-
-    $A$ is scaled by $2^{-s}$ to 1-norm at most 1, where the Taylor remainder is below
-    $1/19! < 10^{-17}$, then squared back $s$ times. Only matrix products, so it
-    compiles in a fraction of the time of `jax.scipy.linalg.expm` (whose Pade
-    branches dominated the fast path's compile time) and batches under `vmap`.
-    """
+def _expm_taylor(A: Array, degree: int) -> Array:
     norm = jnp.max(jnp.sum(jnp.abs(A), axis=-2))
     s = jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300)))
     s = jnp.clip(jnp.where(jnp.isfinite(s), s, 0.0), 0.0, 1023.0).astype(jnp.int32)
@@ -109,3 +103,49 @@ def expm(A: Float[Array, "d d"], *, degree: int = 18) -> Float[Array, "d d"]:
     for k in range(degree, 0, -1):
         E = eye + (X @ E) / k
     return jax.lax.fori_loop(0, s, lambda _, M: M @ M, E)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _expm(A: Array, degree: int) -> Array:
+    return _expm_taylor(A, degree)
+
+
+def _expm_fwd(A, degree):
+    return _expm_taylor(A, degree), A
+
+
+def _expm_bwd(degree, A, G):
+    # d<G, e^A> = <L(A^T, G), dA>, with the Frechet derivative L(A^T, G) the top-right
+    # block of exp([[A^T, G], [0, A^T]]) (Higham, "Functions of Matrices", 2008,
+    # thm. 3.6). G is scaled to A's norm first, so that it adds no squarings.
+    n = A.shape[-1]
+    scale = jnp.max(jnp.abs(G))
+    size = jnp.maximum(jnp.max(jnp.sum(jnp.abs(A), axis=-2)), 1.0)
+    unit = jnp.where(scale > 0, size / jnp.where(scale > 0, scale, 1.0), 0.0)
+    zero = jnp.zeros_like(A)
+    block = jnp.block([[A.T, G * unit], [zero, A.T]])
+    L = _expm_taylor(block, degree)[:n, n:]
+    return (jnp.where(scale > 0, L / jnp.where(unit > 0, unit, 1.0), zero),)
+
+
+_expm.defvjp(_expm_fwd, _expm_bwd)
+
+
+def expm(A: Float[Array, "d d"], *, degree: int = 18) -> Float[Array, "d d"]:
+    """$e^A$ by scaling and squaring with a degree-18 Taylor polynomial.
+
+    $A$ is scaled by $2^{-s}$ to 1-norm at most 1, where the Taylor remainder is below
+    $1/19! < 10^{-17}$, then squared back $s$ times (a `fori_loop` over the traced
+    count $s$). Only matrix products, so it compiles in a fraction of the time of
+    `jax.scipy.linalg.expm` (whose Pade branches dominated the fast path's compile
+    time) and batches under `vmap`.
+
+    Reverse-mode differentiable (`jax.grad`, `jax.vjp`; a `jax.custom_vjp`, so not
+    `jax.jvp`): the cotangent of $A$ for a cotangent $G$ of $e^A$ is the Frechet
+    derivative $L(A^\\top, G)$, the top-right block of
+    $\\exp\\begin{bmatrix} A^\\top & G \\\\ 0 & A^\\top \\end{bmatrix}$, computed by the
+    same routine (the loop over $s$ itself is never differentiated). One routine serves
+    the linear Monte-Carlo path (`propagate`) and the exact finite-horizon losses
+    (`nejax._exact`).
+    """
+    return _expm(A, int(degree))

@@ -48,6 +48,7 @@ class MonteCarloSummary(eqx.Module):
     remarks: tuple = ()
 
     def to_dict(self) -> dict:
+        """The summary as a JSON-ready dict (what `MonteCarloResult.save` writes)."""
         return {
             "num_trajectories": self.num_trajectories,
             "fraction_converged": self.fraction_converged,
@@ -104,6 +105,7 @@ class MonteCarloResult(eqx.Module):
 
     @property
     def num_trajectories(self) -> int:
+        """How many trajectories the run holds."""
         return int(self.final_ne_error.shape[0])
 
     @property
@@ -131,6 +133,8 @@ class MonteCarloResult(eqx.Module):
     def summary(
         self, quantile_levels: Sequence[float] = (0.0, 0.05, 0.5, 0.95, 1.0)
     ) -> MonteCarloSummary:
+        """Quantiles of the per-trajectory outputs at `quantile_levels`, the worst
+        trajectory, the fraction converged, the status counts and `remarks`."""
         levels = tuple(float(q) for q in quantile_levels)
 
         def quant(x):

@@ -1,6 +1,6 @@
 """`simulate`: integrate a closed loop with diffrax."""
 
-from typing import Optional
+from typing import Any, Optional
 
 import diffrax
 import equinox as eqx
@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _perturbed as perturbed
 from . import _validate as check
 from ._agent import Agents
 from ._closed_loop import ClosedLoop, LoopState
@@ -20,6 +21,7 @@ from ._game import (
     pseudo_gradient,
 )
 from ._graph import Graph
+from ._noise import Noise
 from ._progress import announce_compilation, compile_in_background, Stopwatch
 from ._solution import (
     OUTCOME_DIVERGED,
@@ -55,6 +57,10 @@ def simulate(
     throw: bool = True,
     divergence_bound: Optional[float] = 1e6,
     progress: bool = False,
+    noise: Optional[Noise] = None,
+    key: Optional[Array] = None,
+    plant_disturbance: Any = None,
+    adaptive: Optional[bool] = None,
 ) -> Solution:
     """Simulate the closed loop of `game` and `agents` from $t_0$ to $t_1$.
 
@@ -94,6 +100,23 @@ def simulate(
       off. Neither raises, whatever `throw` says.
     - `progress`: say when the closed loop is being compiled (a first call; later
       calls with the same structure reuse it) and report compile and run times.
+    - `noise`: a `nejax.Noise`: white noise on the measured gradients, the exchanged
+      estimates and the inputs, which makes the closed loop an SDE with additive noise
+      (`nejax._perturbed`). `solver` then defaults to `diffrax.ShARK()` and the step
+      is fixed: `dt0` if given (rounded down so that the uniform save times are
+      steps), else chosen from the loop's fastest rate (see `nejax._perturbed`).
+      `None` (default): the ODE.
+    - `key`: the PRNG key of the Brownian motion (a `diffrax.VirtualBrownianTree`),
+      required with `noise`: the same key gives the same noise path.
+    - `plant_disturbance`: the disturbance that really acts on the plant, when it
+      differs from the agents' model (`nejax._mismatch`): an `Exosystem` (shared) or
+      one per agent, whose state `w0` then is (shape `(N, q_p)`), or a callable
+      `d(t)` returning the game's profile shape (`w0` must then be left out). The
+      agents keep their internal model. `None` (default): the model's own
+      $D_i e^{S_i t} w_i(0)$.
+    - `adaptive`: with `noise` or `plant_disturbance`, `True` for a PID-controlled
+      step (`rtol`, `atol`; for SDEs read the caveats in `nejax._perturbed`), `False`
+      for a fixed step; default: fixed with noise, adaptive without.
 
     **Returns:** a `Solution`. Compiled once per game, agents structure, graph
     structure and solver; `jax.jit`, `jax.vmap` (over `w0`, `x0`, graphs) and
@@ -108,13 +131,27 @@ def simulate(
         ts = check.save_times(ts, t0, t1)
     rtol, atol = check.tolerances(rtol, atol)
     max_steps = check.integer("max_steps", max_steps, minimum=1)
-    solver = check.solver(solver) or diffrax.Tsit5()
+    solver = check.solver(solver) or (diffrax.ShARK() if noise is not None else diffrax.Tsit5())
     adjoint = check.adjoint(adjoint) or diffrax.RecursiveCheckpointAdjoint()
     if dt0 is not None and not is_traced(dt0):
         dt0 = check.positive("dt0", dt0)
     throw = check.boolean("throw", throw)
     progress = check.boolean("progress", progress)
     divergence_bound = check.optional_positive("divergence_bound", divergence_bound)
+    # Noise and disturbance-model mismatch (`nejax._perturbed`), checked before
+    # anything compiles; `pert` is None for the nominal loop.
+    pert = perturbed.perturbation(
+        loop, noise=noise, key=key, plant_disturbance=plant_disturbance,
+        adaptive=adaptive, span=None if span_traced else t1 - t0,
+    )
+    w_plant = None
+    if pert is not None:
+        w0, w_plant = perturbed.plant_state(pert, w0, loop)
+    elif key is not None:
+        raise ValueError(
+            "`key` draws the Brownian motion of a noisy run, but no `noise` was given; "
+            "pass `noise=nejax.Noise(...)` or drop `key`."
+        )
     y0 = loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0, w0=w0)
     dtype = y0.actions.dtype
     if x_star is not None:
@@ -125,8 +162,12 @@ def simulate(
         relative = False
     t0, t1, ts = (check.to_device(v, dtype) for v in (t0, t1, ts))
     rtol, atol = check.to_device(rtol, dtype), check.to_device(atol, dtype)
-    solve_args = (loop, y0, t0, t1, ts)
-    traced = is_traced((loop, y0, t0, t1, ts, x_star, dt0))
+    solve, start = _solve, y0
+    if pert is not None:
+        w_plant = y0.exosystem if w_plant is None else check.to_device(w_plant, dtype)
+        solve, start = perturbed.simulate_solve, (y0, pert, w_plant)
+    solve_args = (loop, start, t0, t1, ts)
+    traced = is_traced((loop, start, t0, t1, ts, x_star, dt0))
     solve_options = dict(
         solver=solver,
         max_steps=max_steps,
@@ -147,14 +188,14 @@ def simulate(
             if not traced:
                 dummy = check.to_device(np.zeros(game.profile_shape), dtype)
                 background = compile_in_background(
-                    _solve, *solve_args, dummy, dt0, rtol, atol, **solve_options
+                    solve, *solve_args, dummy, dt0, rtol, atol, **solve_options
                 )
             x_star = nash_equilibrium(game, _initial_actions(game, y0))
             if background is not None:
                 background.join()
-            solution, _ = _solve(*solve_args, x_star, dt0, rtol, atol, **solve_options)
+            solution, _ = solve(*solve_args, x_star, dt0, rtol, atol, **solve_options)
         else:
-            solution, x0_ok = _solve(*solve_args, x_star, dt0, rtol, atol, **solve_options)
+            solution, x0_ok = solve(*solve_args, x_star, dt0, rtol, atol, **solve_options)
             if not traced and not bool(x0_ok):
                 raise ValueError(
                     "`x0`: the costs or their gradients are not finite at the initial "

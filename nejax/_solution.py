@@ -75,6 +75,8 @@ class Solution(eqx.Module):
 
     @property
     def succeeded(self) -> Array:
+        """Whether diffrax's solve succeeded (`result == successful`), per element of a
+        batch."""
         return self.result == diffrax.RESULTS.successful
 
     @property
@@ -96,4 +98,5 @@ class Solution(eqx.Module):
 
     @property
     def final_ne_error(self) -> Array:
+        """$\\|x(t_1) - x^*\\|$, the last saved NE error."""
         return self.ne_error[..., -1]

@@ -1,0 +1,147 @@
+site_name: nejax
+site_description: >-
+  Simulate, differentiate and tune Nash-equilibrium-seeking dynamics for networked
+  agents that reject disturbances (JAX).
+docs_dir: docs
+site_dir: site
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - navigation.footer
+    - toc.follow
+    - content.code.copy
+    - search.suggest
+    - search.highlight
+  palette:
+    - scheme: default
+      primary: indigo
+      accent: indigo
+      toggle:
+        icon: material/weather-night
+        name: Dark mode
+    - scheme: slate
+      primary: indigo
+      accent: indigo
+      toggle:
+        icon: material/weather-sunny
+        name: Light mode
+
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+
+# The notebooks live in `notebooks/` (the test suite executes them there): one hook adds
+# them to the site as pages, which mkdocs-jupyter renders with their stored outputs
+# (`execute: false`). The other writes the `nejax --help` texts into cli.md.
+hooks:
+  - docs/_hooks/notebooks.py
+  - docs/_hooks/cli_help.py
+exclude_docs: |
+  _hooks/
+watch:
+  - nejax
+  - notebooks
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - md_in_html
+  - def_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.details
+  - pymdownx.highlight:
+      anchor_linenums: true
+  - pymdownx.inlinehilite
+  - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
+
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+
+plugins:
+  - search
+  - autorefs
+  - mkdocs-jupyter:
+      include: ["*.ipynb"]
+      execute: false
+      ignore_h1_titles: true
+      include_source: true
+      cache: false
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: ["."]
+          options:
+            # The docstrings are diffrax-style Markdown (`**Arguments:**` lists,
+            # `$...$` maths), not Google/NumPy sections: render them as Markdown.
+            docstring_style: null
+            show_root_heading: true
+            show_root_full_path: false
+            show_root_toc_entry: true
+            show_source: false
+            show_bases: false
+            show_signature_annotations: true
+            separate_signature: true
+            signature_crossrefs: true
+            line_length: 88
+            members_order: source
+            heading_level: 2
+            # Classes list their documented public methods and properties (their
+            # fields are described in the class docstring, and undocumented members
+            # are left out).
+            merge_init_into_class: true
+            filters: ["!^_"]
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Concepts:
+      - Games and costs: concepts/games.md
+      - Agents: concepts/agents.md
+      - The paper's closed loops: concepts/closed-loops.md
+      - Exosystems and observers: concepts/exosystems.md
+  - Guides:
+      - Monte-Carlo: guides/montecarlo.md
+      - Tuning gains: guides/tuning.md
+      - Certificates: guides/certificates.md
+      - Sharding and jax.distributed: guides/sharding.md
+      - Checkpoints: guides/checkpoints.md
+      - Compilation cache: guides/compilation-cache.md
+  - Command line: cli.md
+  - The paper's experiments: paper.md
+  - Examples:
+      - Quickstart: notebooks/01_quickstart.ipynb
+      - Sensor network: notebooks/02_sensor_network.ipynb
+      - OSNR game: notebooks/03_osnr_game.ipynb
+      - Gain tuning: notebooks/04_gain_tuning.ipynb
+  - API reference:
+      - Overview: api/index.md
+      - Games: api/game.md
+      - Graphs: api/graph.md
+      - Disturbances: api/disturbance.md
+      - Agents: api/agents.md
+      - Closed loop: api/closed-loop.md
+      - simulate and Solution: api/simulate.md
+      - Monte-Carlo: api/montecarlo.md
+      - Tuning: api/tune.md
+      - Losses: api/losses.md
+      - Certificates: api/certify.md
+      - Exact losses and worst cases: api/exact.md
+      - Noise and linear response: api/noise.md
+      - Scenarios: api/scenarios.md
+      - Plots: api/plot.md
+      - Compilation cache: api/cache.md
