@@ -121,6 +121,7 @@ nav:
       - Sharding and jax.distributed: guides/sharding.md
       - Checkpoints: guides/checkpoints.md
       - Compilation cache: guides/compilation-cache.md
+      - Robustness (noise, mismatch): guides/robustness.md
   - Command line: cli.md
   - The paper's experiments: paper.md
   - Examples:

@@ -49,7 +49,7 @@ from ._custom_types import Array, ArrayLike, Float, Int, RealScalarLike
 from ._error_coordinates import coordinates, traced_change_of_coordinates
 from ._game import Game, own_gradients
 from ._graph import Graph
-from ._linear import affine_parts, flat_vector_field
+from ._linear import affine_parts, expm, flat_vector_field
 from ._lyapunov import solve_lyapunov
 from ._sets import Ball, Box
 
@@ -415,32 +415,6 @@ def error_dynamics(loop: ClosedLoop):
     return A[:, :n_core], A[:, n_core:], P[:n_core], raw_w, x_star, y_star
 
 
-def _expm(A: Float[Array, "n n"], *, degree: int = 18) -> Float[Array, "n n"]:
-    """$e^A$ by scaling and squaring with a degree-18 Taylor polynomial, as
-    `nejax._linear.expm`, but reverse-differentiable: the squarings run in a `scan`
-    of 64 steps whose step `k` squares only while `k < s` (a `cond`), where
-    `_linear.expm`'s `fori_loop` over a traced count cannot be transposed. The Horner
-    steps are a `scan` too: this compiles in half the time of
-    `jax.scipy.linalg.expm`, whose Pade branches dominated the exact loss's compile
-    time."""
-    norm = jnp.max(jnp.sum(jnp.abs(A), axis=-2))
-    s = jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300)))
-    s = jnp.clip(jnp.where(jnp.isfinite(s), s, 0.0), 0.0, 63.0).astype(jnp.int32)
-    X = A * jnp.exp2(-s.astype(A.dtype))
-    eye = jnp.eye(A.shape[-1], dtype=A.dtype)
-
-    def horner(E, k):
-        return eye + (X @ E) / k, None
-
-    E, _ = jax.lax.scan(horner, eye, jnp.arange(degree, 0, -1).astype(A.dtype))
-
-    def square(M, k):
-        return jax.lax.cond(k < s, lambda M: M @ M, lambda M: M, M), None
-
-    E, _ = jax.lax.scan(square, E, jnp.arange(64))
-    return E
-
-
 def quadratic_loss(
     game: Game,
     agents: Agents,
@@ -499,7 +473,7 @@ def quadratic_loss(
     t1 = jnp.asarray(t1, dtype)
     finite_t1 = jnp.isfinite(t1)
     t_eff = jnp.where(finite_t1, t1, 0.0)
-    Phi = _expm(A * t_eff)
+    Phi = expm(A * t_eff)
     # ISE on [0, t1]: X - e^{A^T t1} X e^{A t1}; on [0, inf): X.
     X = jnp.where(finite_t1, X - Phi.T @ X @ Phi, X)
 

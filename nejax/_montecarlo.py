@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _validate as check
+from . import _perturbed as perturbed, _validate as check
 from ._agent import Agents
 from ._checkpoint import Checkpoint, Fingerprint, prepare_folder, versions
 from ._closed_loop import ClosedLoop
@@ -20,6 +20,8 @@ from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._game import cost_values, equilibrium_or_given, Game, nash_equilibrium
 from ._graph import Graph, is_connected
 from ._montecarlo_result import MonteCarloResult
+from ._noise import Noise
+from ._noise_statistics import from_chunks
 from ._progress import progress_bar, Stopwatch
 from ._sets import Ball, Box, RandomGraphs, sample_w
 from ._sharding import gather_chunks, num_local_devices, owned_chunks, process_layout
@@ -63,6 +65,11 @@ def montecarlo(
     keep_ne_error: bool = False,
     progress: bool = True,
     max_linear_size: int = 1024,
+    noise: Optional[Noise] = None,
+    plant_disturbance: Any = None,
+    dt0: Optional[RealScalarLike] = None,
+    adaptive: Optional[bool] = None,
+    burn_in: Optional[RealScalarLike] = None,
 ) -> MonteCarloResult:
     """Run the closed loop of `game` and `agents` from `n` disturbances $w(0) \\in
     \\mathcal{W}$ (and on a family of graphs), and report every trajectory.
@@ -132,6 +139,24 @@ def montecarlo(
     - `keep_ne_error`: also return every trajectory's NE error over time.
     - `progress`: show a tqdm progress bar.
     - `max_linear_size`: the largest state `"auto"` sends to the linear path.
+    - `noise`: a `nejax.Noise`: every trajectory is an SDE with its own Brownian
+      motion, drawn from `fold_in(fold_in(key, 2), i)` for trajectory `i` (so it does
+      not depend on `chunk_size`; `key` is then required), each solved on its own
+      (`jax.vmap`; `method` must be `"auto"` or `"vmap"`, and is reported as
+      `"sde"`), with `solver` defaulting to `diffrax.ShARK()` and the step rule of
+      `simulate` (`dt0`, `adaptive`; see `nejax._perturbed`). The result's
+      `noise_statistics` (a `nejax.NoiseStatistics`) holds the mean-square NE error
+      over time with its standard error, and the stationary RMS from `burn_in` on.
+    - `plant_disturbance`: the disturbance that really acts on the plant, as for
+      `simulate`: exosystems (one shared or one per agent), whose initial states `W`
+      then are (shape `(n, N, q_p)`), or a callable `d(t)`, the same for every
+      trajectory (pass `W=None` and `n`: the trajectories then differ by their noise
+      only). Trajectories are solved one by one (`method` `"auto"` or `"vmap"`).
+    - `dt0`: the fixed step of a noisy run (default: the rule of `nejax._perturbed`),
+      or the first step of an adaptive one.
+    - `adaptive`: as for `simulate` (default: a fixed step with noise).
+    - `burn_in`: with noise, the time from which `noise_statistics` averages the
+      stationary mean square (default `t1 / 2`).
 
     **Returns:** a `MonteCarloResult`; `.summary()` gives quantiles, the worst $w(0)$
     and graph, and the fraction converged. A failing trajectory (diverged, step
@@ -146,7 +171,9 @@ def montecarlo(
     rtol, atol = check.tolerances(rtol, atol)
     max_steps = check.integer("max_steps", max_steps, minimum=1)
     divergence_bound = check.optional_positive("divergence_bound", divergence_bound)
-    solver = check.solver(solver) or diffrax.Tsit5()
+    solver = check.solver(solver) or (
+        diffrax.ShARK() if noise is not None else diffrax.Tsit5()
+    )
     if method == "batched" and isinstance(solver, diffrax.AbstractImplicitSolver):
         raise ValueError(
             "`method='batched'` with an implicit solver would build one Jacobian for "
@@ -159,10 +186,20 @@ def montecarlo(
         chunk_size = check.integer("chunk_size", chunk_size, minimum=1)
     num_dev = num_local_devices(devices)
 
-    w_shape = (game.num_agents, loop.agents.exosystem_size)
-    explicit, n = _disturbances(W, n, key, w_shape)
     key_data = None if key is None else check.prng_key("key", key)
     mode, rep_graph, graph_key = _graph_family(graphs, game, key_data)
+    # Noise and disturbance-model mismatch (`nejax._perturbed`): checked here too.
+    pert = _perturbation(
+        game, agents, rep_graph, noise, key_data, plant_disturbance, adaptive, dt0,
+        burn_in, t1, method,
+    )
+    w_shape = (game.num_agents, loop.agents.exosystem_size)
+    if pert is not None and pert.mismatch:
+        w_shape = (game.num_agents, pert.plant.state_size)
+    if pert is not None and pert.plant.function is not None:
+        explicit, n = _no_disturbance_states(W, n, w_shape)
+    else:
+        explicit, n = _disturbances(W, n, key, w_shape)
     checkpoint_dir = None if checkpoint is None else prepare_folder(checkpoint, "checkpoint")
 
     # Everything above is a host-side check; from here on, things are traced.
@@ -180,6 +217,7 @@ def montecarlo(
                 t1=t1, num_saves=num_saves, tol=tol, method=method, solver=solver,
                 rtol=rtol, atol=atol, max_steps=max_steps,
                 divergence_bound=divergence_bound, max_linear_size=max_linear_size,
+                perturbation=pert,
             )
             bar.set_description(f"montecarlo ({problem.method})")
             if explicit is None:
@@ -210,7 +248,7 @@ def montecarlo(
 def _problem(
     game, agents, graphs, mode, rep_graph, graph_key, params, x_star, x0, v0, xi0,
     estimates0, *, n, chunk_size, num_devices, t1, num_saves, tol, method, solver,
-    rtol, atol, max_steps, divergence_bound, max_linear_size,
+    rtol, atol, max_steps, divergence_bound, max_linear_size, perturbation=None,
 ) -> tuple[Problem, ClosedLoop, int]:
     """The `Problem` of a run (Nash equilibria found, strategy chosen) and its chunk
     size."""
@@ -220,7 +258,10 @@ def _problem(
     param_batch, x_stars = _parameter_sweep(game, params, x_star, dtype)
     x_star = game.to_profile(x_stars[0])
     state_size = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(template))
-    method = resolve_method(method, rep_loop, template, solver, state_size, max_linear_size)
+    if perturbation is None:
+        method = resolve_method(method, rep_loop, template, solver, state_size, max_linear_size)
+    else:  # one SDE (or mismatched ODE) per trajectory: see `_perturbation`
+        method = "sde" if perturbation.noise is not None else "vmap"
     if chunk_size is None:
         largest = 16384 if method == "linear" else 4096
         chunk_size = -(-n // -(-n // largest))  # equal chunks of at most `largest`
@@ -256,6 +297,7 @@ def _problem(
         if divergence_bound is None
         else check.to_device(divergence_bound, dtype),
         check_domain=method != "linear" or has_domain(game, x_star, template),
+        perturbation=perturbation,
     )
     return problem, rep_loop, chunk_size
 
@@ -328,6 +370,57 @@ def _disturbances(W, n, key, w_shape) -> tuple[Optional[np.ndarray], int]:
     if key is not None:
         check.prng_key("key", key)
     return explicit, explicit.shape[0]
+
+
+def _perturbation(
+    game, agents, rep_graph, noise, key_data, plant_disturbance, adaptive, dt0,
+    burn_in, t1, method,
+):
+    """The run's `nejax._perturbed.Perturbation` (noise, plant disturbance, step), or
+    `None` for the nominal loop: host-side checks only."""
+    if noise is None and plant_disturbance is None:
+        for name, value in (("dt0", dt0), ("burn_in", burn_in)):
+            if value is not None:
+                raise ValueError(
+                    f"`{name}` is for noisy runs (`noise=`) and runs with a "
+                    "`plant_disturbance`; drop it for the nominal loop."
+                )
+    loop = ClosedLoop(game, agents, rep_graph)
+    if noise is not None:
+        if burn_in is None:
+            burn_in = 0.5 * t1
+        burn_in = check.real("burn_in", burn_in, minimum=0.0)
+        if not burn_in < t1:
+            raise ValueError(
+                f"`burn_in` must be < `t1` = {t1:g}, got {burn_in:g}: the stationary "
+                "statistics average over [burn_in, t1]."
+            )
+    elif burn_in is not None:
+        raise ValueError("`burn_in` sets the window of the noise statistics: pass `noise`.")
+    pert = perturbed.perturbation(
+        loop, noise=noise, key=key_data, plant_disturbance=plant_disturbance,
+        adaptive=adaptive, dt0=dt0, burn_in=burn_in,
+    )
+    if pert is not None and method not in ("auto", "vmap"):
+        raise ValueError(
+            f"`method={method!r}` is for the nominal closed loop; with `noise` or a "
+            "`plant_disturbance` every trajectory is solved on its own: use "
+            "`method='auto'` or `'vmap'`."
+        )
+    return pert
+
+
+def _no_disturbance_states(W, n, w_shape) -> tuple[np.ndarray, int]:
+    """With a callable `plant_disturbance` there is no exosystem state to sample."""
+    if W is not None:
+        raise ValueError(
+            "`W`: a callable `plant_disturbance` d(t) has no exosystem state to sample; "
+            "pass `W=None` and `n` (the trajectories then differ by their noise only)."
+        )
+    if n is None:
+        raise ValueError("`n` is required with `W=None`: how many trajectories to run.")
+    n = check.integer("n", n, minimum=1)
+    return np.zeros((n,) + w_shape), n
 
 
 def _parameter_sweep(game: Game, params, x_star, dtype):
@@ -453,6 +546,13 @@ def _chunk_layout(problem: Problem, chunk_size: int, keep_ne_error: bool) -> dic
     }
     if keep_ne_error:
         layout["ne_error"] = ((B, T), "f")
+    if problem.perturbation is not None and problem.perturbation.noise is not None:
+        layout.update(
+            stationary_mean_square=((B,), "f"),
+            chunk_ms_sum=((T,), "f"),
+            chunk_ms_sq_sum=((T,), "f"),
+            chunk_ms_count=((T,), "i"),
+        )
     return layout
 
 
@@ -465,6 +565,10 @@ def _fingerprint(loop: ClosedLoop, problem: Problem, w_all, run: dict) -> str:
     fp.add_jaxpr("vector_field", jax.make_jaxpr(lambda y: loop.vector_field(0.0, y))(template))
     x = problem.game.to_profile(problem.x_stars[0])
     fp.add_jaxpr("costs", jax.make_jaxpr(lambda x: cost_values(problem.game, x))(x))
+    pert = problem.perturbation  # its arrays (noise, plant, key, step) are leaves below
+    if pert is not None and pert.plant.function is not None:
+        t = np.zeros((), problem.ts.dtype)
+        fp.add_jaxpr("plant_disturbance", jax.make_jaxpr(pert.plant.function)(t))
     leaves = jax.tree_util.tree_leaves_with_path(problem)
     for path, leaf in leaves:
         if isinstance(leaf, (jax.Array, np.ndarray)):
@@ -501,6 +605,12 @@ def _assemble(problem, chunks, n, chunk_size, w_all, graphs, graph_key, wall):
         geo = np.exp(logsum / count)
     keys = np.array([chunks[c]["chunk_worst_key"] for c in order])
     worst_chunk = int(np.argmax(keys))
+    noise_statistics = None
+    if "stationary_mean_square" in per:
+        noise_statistics = from_chunks(
+            problem.ts, [chunks[c] for c in order], per.pop("stationary_mean_square"),
+            problem.perturbation.burn_in,
+        )
     return MonteCarloResult(
         w0=w_all,
         final_ne_error=per["final_ne_error"],
@@ -520,4 +630,5 @@ def _assemble(problem, chunks, n, chunk_size, w_all, graphs, graph_key, wall):
         graphs=graphs,
         graph_key=graph_key,
         wall_time=float(wall),
+        noise_statistics=noise_statistics,
     )

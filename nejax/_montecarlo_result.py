@@ -80,8 +80,11 @@ class MonteCarloResult(eqx.Module):
       `worst_ne_error`: the NE error over time of the trajectory with the largest
       final error; `ne_error`: every trajectory's NE error, shape `(n, T)`, only with
       `keep_ne_error=True` (else `None`).
-    - `method`: the integration method used (`"linear"`, `"vmap"` or `"batched"`);
-      `tol`; `graphs`: the graph spec; `wall_time`: seconds spent.
+    - `method`: the integration method used (`"linear"`, `"vmap"`, `"batched"`, or
+      `"sde"` for a noisy run); `tol`; `graphs`: the graph spec; `wall_time`: seconds
+      spent.
+    - `noise_statistics`: with `noise`, a `nejax.NoiseStatistics` (mean-square NE
+      error over time with its standard error, stationary RMS); else `None`.
     """
 
     w0: np.ndarray
@@ -102,6 +105,7 @@ class MonteCarloResult(eqx.Module):
     graphs: Any
     graph_key: Optional[np.ndarray]
     wall_time: float = eqx.field(static=True)
+    noise_statistics: Optional[Any] = None  # a `NoiseStatistics` for a noisy run
 
     @property
     def num_trajectories(self) -> int:
@@ -212,8 +216,8 @@ class MonteCarloResult(eqx.Module):
         return notes
 
     def save(self, out_dir: Union[str, os.PathLike]) -> dict:
-        """Write `results.npz` (every per-trajectory array) and `summary.json` to
-        `out_dir`; returns the summary as a dict."""
+        """Write `results.npz` (every per-trajectory array, and the noise statistics of
+        a noisy run) and `summary.json` to `out_dir`; returns the summary as a dict."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         arrays = {
@@ -235,9 +239,24 @@ class MonteCarloResult(eqx.Module):
         }
         if self.ne_error is not None:
             arrays["ne_error"] = self.ne_error
+        noise = self.noise_statistics
+        if noise is not None:
+            arrays.update(
+                noise_mean_square=noise.mean_square,
+                noise_mean_square_stderr=noise.mean_square_stderr,
+                stationary_mean_square=noise.stationary_mean_square_per_trajectory,
+            )
         np.savez(out / "results.npz", **arrays)
         summary = self.summary().to_dict()
         summary["wall_time_s"] = self.wall_time
+        if noise is not None:
+            summary["noise"] = {
+                "burn_in": noise.burn_in,
+                "stationary_mean_square": noise.stationary_mean_square,
+                "stationary_mean_square_stderr": noise.stationary_mean_square_stderr,
+                "stationary_rms": noise.stationary_rms,
+                "stationary_rms_stderr": noise.stationary_rms_stderr,
+            }
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
         return summary
 

@@ -8,8 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _perturbed as perturbed
-from . import _validate as check
+from . import _perturbed as perturbed, _validate as check
 from ._agent import Agents
 from ._closed_loop import ClosedLoop, LoopState
 from ._custom_types import Array, ArrayLike, RealScalarLike
@@ -131,7 +130,9 @@ def simulate(
         ts = check.save_times(ts, t0, t1)
     rtol, atol = check.tolerances(rtol, atol)
     max_steps = check.integer("max_steps", max_steps, minimum=1)
-    solver = check.solver(solver) or (diffrax.ShARK() if noise is not None else diffrax.Tsit5())
+    solver = check.solver(solver) or (
+        diffrax.ShARK() if noise is not None else diffrax.Tsit5()
+    )
     adjoint = check.adjoint(adjoint) or diffrax.RecursiveCheckpointAdjoint()
     if dt0 is not None and not is_traced(dt0):
         dt0 = check.positive("dt0", dt0)
@@ -142,7 +143,7 @@ def simulate(
     # anything compiles; `pert` is None for the nominal loop.
     pert = perturbed.perturbation(
         loop, noise=noise, key=key, plant_disturbance=plant_disturbance,
-        adaptive=adaptive, span=None if span_traced else t1 - t0,
+        adaptive=adaptive,
     )
     w_plant = None
     if pert is not None:
@@ -166,6 +167,8 @@ def simulate(
     if pert is not None:
         w_plant = y0.exosystem if w_plant is None else check.to_device(w_plant, dtype)
         solve, start = perturbed.simulate_solve, (y0, pert, w_plant)
+        if dt0 is not None:  # the fixed step is data: one compilation for every step
+            dt0 = check.to_device(dt0, dtype)
     solve_args = (loop, start, t0, t1, ts)
     traced = is_traced((loop, start, t0, t1, ts, x_star, dt0))
     solve_options = dict(

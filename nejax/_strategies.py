@@ -64,6 +64,8 @@ class Problem(eqx.Module):
     num_devices: int = eqx.field(static=True)
     divergence_bound: Optional[Array]
     check_domain: bool = eqx.field(static=True, default=True)
+    # Noise and disturbance-model mismatch (`nejax._perturbed.Perturbation`), or None.
+    perturbation: Any = None
 
     @property
     def varying(self) -> bool:
@@ -415,7 +417,14 @@ def compute_chunk(problem: Problem, idx, w, valid, maps):
     announce_compilation(
         f"the {method} strategy for chunks of {idx.shape[0]} trajectories"
     )
-    if method == "linear" and not problem.varying:
+    if problem.perturbation is not None:  # noise or a plant disturbance
+        from ._perturbed import montecarlo_batch
+
+        def sub(params, batch):
+            return montecarlo_batch(params, batch)
+
+        params = problem
+    elif method == "linear" and not problem.varying:
         def sub(params, batch):
             prob, mp = params
             return _linear_fixed(prob, batch, mp)
@@ -460,6 +469,12 @@ def compute_chunk(problem: Problem, idx, w, valid, maps):
         worst_key=final_key[worst],
         worst_curve=ne[worst],
     )
+    if problem.perturbation is not None and problem.perturbation.noise is not None:
+        from ._perturbed import noise_chunk_statistics
+
+        extra, extra_chunk = noise_chunk_statistics(problem, ne, valid)
+        per.update(extra)
+        per_chunk.update(extra_chunk)
     return per, per_chunk
 
 

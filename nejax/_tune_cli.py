@@ -83,8 +83,10 @@ def run_tune(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     # Held-out trajectories (fresh key) before and after, over the scenario's horizon.
-    w_test = problem["W"].sample(
-        jax.random.PRNGKey(int(args.seed) + 12345), 4, problem["W"].low.shape
+    from ._sets import sample_w
+
+    w_test = sample_w(
+        problem["W"], jax.random.PRNGKey(int(args.seed) + 12345), 4, problem["W"].low.shape
     )
 
     def trajectories(agents):
@@ -118,7 +120,11 @@ def run_tune(args: argparse.Namespace) -> int:
     _, after = trajectories(result.agents)
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
     ax0.plot(np.asarray(result.loss_history))
-    ax0.set(xlabel="step", ylabel="training loss (ISE)", title=f"{args.scenario}: loss")
+    ax0.set(
+        xlabel="step",
+        ylabel=f"training loss (ISE, {result.loss_kind})",
+        title=f"{args.scenario}: loss",
+    )
     for k in range(before.shape[0]):
         ax1.semilogy(
             ts[k], before[k], "C0", alpha=0.7, label="hand-picked" if k == 0 else None
@@ -139,6 +145,8 @@ def run_tune(args: argparse.Namespace) -> int:
         "batch_size": batch,
         "t1": problem["t1"],
         "loss": "ise",
+        "loss_kind": result.loss_kind,
+        "objective": result.objective,
         "validation_before": float(result.validation_before),
         "validation_after": float(result.validation_after),
         "improvement": float(result.improvement),
@@ -161,7 +169,8 @@ def run_tune(args: argparse.Namespace) -> int:
         report["coefficients_after"] = np.asarray(result.agents.coefficients).tolist()
     (out / "tune.json").write_text(json.dumps(report, indent=2))
     print(
-        f"{args.scenario}: validation ISE {report['validation_before']:.5g} -> "
+        f"{args.scenario} ({result.loss_kind} loss): validation ISE "
+        f"{report['validation_before']:.5g} -> "
         f"{report['validation_after']:.5g} ({100 * report['improvement']:.1f} % lower) "
         f"after {args.steps} steps; wrote {out / 'tune.json'} and {out / 'tune.png'}"
     )

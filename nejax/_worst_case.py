@@ -39,7 +39,7 @@ whole radius goes to the live entries.
 from collections.abc import Callable
 import dataclasses
 import functools
-from typing import Optional, Union
+from typing import NamedTuple, Optional, Union
 
 import diffrax
 import equinox as eqx
@@ -57,6 +57,7 @@ from ._exact import (
     _exact_loss,
     _horizon,
     _initial_observer,
+    _value,
     CONVERGED,
     EXACT_LOSSES,
     initial_conditions,
@@ -70,6 +71,7 @@ from ._exact import (
 )
 from ._game import equilibrium_or_given, Game
 from ._graph import Graph, is_connected
+from ._losses import loss_function
 from ._sets import Ball, Box, sample_w
 from ._simulate import simulate
 from ._solution import Solution
@@ -315,92 +317,144 @@ def _batched_quadratic_loss(game, agents, graphs, initial, horizon, itse):
     return _combined(jax.vmap(one)(graphs))
 
 
-def _quadratic_maximum(
-    quad: QuadraticLoss, W, live: np.ndarray, max_enumeration: int, key
-):
-    """`(w0, value, bound, method, num_vertices, exact)` for a quadratic loss."""
+class MaximiserPlan(NamedTuple):
+    """The static part of the maximisation of a quadratic loss over a `Box` or `Ball`,
+    decided on the host from the set's concrete bounds (`maximiser_plan`).
+
+    - `kind`: `"trust_region"` (Ball), `"vertex_enumeration"` (Box, at most
+      `max_enumeration` free coordinates) or `"vertex_search"` (a larger Box).
+    - `live`: the flat indices of the live entries of $w$.
+    - `free`: for a Box, the positions among `live` of the free entries
+      (`low < high`); empty for a Ball.
+    """
+
+    kind: str
+    live: tuple
+    free: tuple
+
+    @property
+    def exact(self) -> bool:
+        """Whether the maximiser is exact (vertex search gives a local maximum)."""
+        return self.kind != "vertex_search"
+
+    @property
+    def num_vertices(self) -> Optional[int]:
+        return 2 ** len(self.free) if self.kind == "vertex_enumeration" else None
+
+
+def maximiser_plan(W, live: np.ndarray, max_enumeration: int = 16) -> MaximiserPlan:
+    """The `MaximiserPlan` for set `W` (concrete) and the live-entry mask `live`."""
     shape = live.shape
     idx = np.flatnonzero(live.reshape(-1))
-    M = np.asarray(quad.M).reshape(live.size, live.size)[np.ix_(idx, idx)]
-    m = np.asarray(quad.m).reshape(-1)[idx]
-    M = jnp.asarray(M)
-    m = jnp.asarray(m)
     if isinstance(W, Ball):
-        center = jnp.broadcast_to(W.center, shape)
-        c_live = center.reshape(-1)[idx]
-        g = M @ c_live + m
-        u, _ = _ball_maximum_jit(M, g, W.radius)
-        w = center.reshape(-1).at[idx].add(u).reshape(shape)
-        value = quad(w)
-        return w, value, value, "trust_region", None, True
+        return MaximiserPlan("trust_region", tuple(idx.tolist()), ())
+    half = np.broadcast_to(0.5 * (np.asarray(W.high) - np.asarray(W.low)), shape)
+    pos = np.flatnonzero(half.reshape(-1)[idx] > 0)
+    kind = "vertex_enumeration" if len(pos) <= max_enumeration else "vertex_search"
+    return MaximiserPlan(kind, tuple(idx.tolist()), tuple(pos.tolist()))
+
+
+def _live_parts(quad: QuadraticLoss, plan: MaximiserPlan):
+    idx = np.asarray(plan.live, dtype=int)
+    size = quad.m.size
+    M = quad.M.reshape(size, size)[np.ix_(idx, idx)]
+    return M, quad.m.reshape(-1)[idx], idx
+
+
+def _box_form(quad: QuadraticLoss, W: Box, plan: MaximiserPlan):
+    """The loss on the vertices $w = \\text{mid} + h \\odot s$ as
+    $s^\\top B s + 2 b^\\top s + \\ell(\\text{mid})$, with the map `at(s)`."""
+    M, m, idx = _live_parts(quad, plan)
+    shape = quad.m.shape
     low = jnp.broadcast_to(W.low, shape).reshape(-1)
     high = jnp.broadcast_to(W.high, shape).reshape(-1)
-    mid = 0.5 * (low + high)
-    half = 0.5 * (high - low)
-    free = idx[np.asarray(half)[idx] > 0]
-    # The positions of the free entries among the live ones.
-    pos = np.searchsorted(idx, free)
+    mid, half = 0.5 * (low + high), 0.5 * (high - low)
+    pos = np.asarray(plan.free, dtype=int)
+    free = idx[pos]
     g = (M @ mid[idx] + m)[pos]
     h = half[free]
     B = M[np.ix_(pos, pos)] * h[:, None] * h[None, :]
     b = h * g
-    k = len(free)
 
     def at(s):
         return mid.at[free].add(h * s).reshape(shape)
 
-    if k <= max_enumeration:
-        s, _ = _box_vertex_maximum_jit(B, b)
-        w = at(s)
-        value = quad(w)
-        return w, value, value, "vertex_enumeration", 2**k, True
+    return B, b, at, mid.reshape(shape)
+
+
+def _search_starts(B, b, key, num_random: int = 32):
+    """Greedy-ascent starts: the signs of `b`, of the top three eigenvectors of `B`
+    (both signs) and `num_random` random vertices."""
+    k = b.shape[0]
     starts = [jnp.where(b >= 0, 1.0, -1.0)]
     _, vecs = jnp.linalg.eigh(0.5 * (B + B.T))
     for j in range(1, min(3, k) + 1):
         v = jnp.where(vecs[:, -j] >= 0, 1.0, -1.0)
         starts += [v, -v]
-    random = jnp.where(jax.random.bernoulli(key, 0.5, (32, k)), 1.0, -1.0)
-    starts = jnp.concatenate([jnp.stack(starts), random.astype(B.dtype)])
-    s, _ = _box_vertex_search_jit(B, b, starts)
+    random = jnp.where(jax.random.bernoulli(key, 0.5, (num_random, k)), 1.0, -1.0)
+    return jnp.concatenate([jnp.stack(starts), random.astype(B.dtype)])
+
+
+def quadratic_maximiser(
+    quad: QuadraticLoss, W: Union[Box, Ball], plan: MaximiserPlan, key: Array
+) -> tuple[Float[Array, "agents q"], Float[Array, ""]]:
+    """The maximiser of the quadratic loss `quad` over `W` and the loss there, as
+    `plan` says (exact for `"trust_region"` and `"vertex_enumeration"`, the best
+    vertex of a greedy search from several starts for `"vertex_search"`; `key` draws
+    its random starts). Pure JAX: `jit`- and `vmap`-able, and traceable inside a
+    tuning step. Differentiate the loss *at* the returned maximiser (Danskin), with
+    `jax.lax.stop_gradient` on `quad` here. Padded entries stay at the set's centre.
+
+    **Returns:** `(w0, value)`, `w0` of shape `(N, q)`.
+    """
+    shape = quad.m.shape
+    if plan.kind == "trust_region":
+        M, m, idx = _live_parts(quad, plan)
+        center = jnp.broadcast_to(W.center, shape).astype(M.dtype)
+        c_live = center.reshape(-1)[idx]
+        u, _ = ball_maximum(M, M @ c_live + m, W.radius)
+        w = center.reshape(-1).at[idx].add(u).reshape(shape)
+        return w, _value(quad, w)
+    B, b, at, _ = _box_form(quad, W, plan)
+    if plan.kind == "vertex_enumeration":
+        s, _ = box_vertex_maximum(B, b)
+    else:
+        s, _ = box_vertex_search(B, b, _search_starts(B, b, key))
     w = at(s)
-    value = quad(w)
-    base = quad(mid.reshape(shape))
-    _, ball = _ball_maximum_jit(B, b, jnp.sqrt(float(k)))
+    return w, _value(quad, w)
+
+
+_quadratic_maximiser_jit = eqx.filter_jit(quadratic_maximiser)
+
+
+@eqx.filter_jit
+def _box_bound(quad: QuadraticLoss, W: Box, plan: MaximiserPlan) -> Array:
+    """An upper bound on the maximum over a Box (this module's docstring)."""
+    B, b, _, mid = _box_form(quad, W, plan)
+    k = b.shape[0]
+    _, ball = ball_maximum(B, b, jnp.sqrt(float(k)))
     absolute = jnp.sum(jnp.abs(B)) + 2.0 * jnp.sum(jnp.abs(b))
-    bound = base + jnp.minimum(ball, absolute)
+    return _value(quad, mid) + jnp.minimum(ball, absolute)
+
+
+def _quadratic_maximum(
+    quad: QuadraticLoss, W, live: np.ndarray, max_enumeration: int, key
+):
+    """`(w0, value, bound, method, num_vertices, exact)` for a quadratic loss."""
+    plan = maximiser_plan(W, live, max_enumeration)
+    w, value = _quadratic_maximiser_jit(quad, W, plan, key)
+    if plan.exact:
+        return w, value, value, plan.kind, plan.num_vertices, True
+    bound = _box_bound(quad, W, plan)
     exact = bool(float(bound - value) <= 1e-12 * max(1.0, abs(float(bound))))
-    return (
-        w,
-        value,
-        jnp.maximum(bound, value),
-        "vertex_search",
-        int(starts.shape[0]),
-        exact,
-    )
+    num_starts = 1 + 2 * min(3, len(plan.free)) + 32
+    return w, value, jnp.maximum(bound, value), plan.kind, num_starts, exact
 
 
-_ball_maximum_jit = jax.jit(ball_maximum)
-_box_vertex_maximum_jit = jax.jit(box_vertex_maximum)
-_box_vertex_search_jit = jax.jit(box_vertex_search)
 
 
 # --------------------------------------------------------------------------------------
 # The ascent path.
-
-
-def _loss_function(loss) -> Callable[[Solution], Array]:
-    # Imported here: `_tune` will use `worst_case` for robust tuning.
-    from ._tune import LOSSES
-
-    if callable(loss):
-        return loss
-    if isinstance(loss, str) and loss in LOSSES:
-        return LOSSES[loss]
-    raise ValueError(
-        f"`loss` must be one of {sorted(LOSSES)} or a callable `loss(solution) -> "
-        f"scalar` for the ascent path, got {loss!r} ('itse' is exact-only: quadratic "
-        "games)."
-    )
 
 
 def _unit_map(W, live: np.ndarray):
@@ -481,12 +535,20 @@ def _ascent_step(
         return jax.value_and_grad(objective)(ui)
 
     values, grads = jax.vmap(value_and_grad)(u)
-    ok = jnp.isfinite(values)[:, None, None] & jnp.all(
-        jnp.isfinite(grads), axis=(1, 2), keepdims=True
-    )
-    # Ascent: the optimiser minimises -loss; non-finite elements take no step.
+    u_next, state = ascent_update(u, state, values, grads, project, optimizer)
+    return values, u_next, state
+
+
+def ascent_update(u, state, values, grads, project, optimizer):
+    """One projected ascent update of a batch of points `u` (leading axis) with
+    gradients `grads` of `values`: the optimiser minimises $-\\ell$, points whose value
+    or gradient is not finite take no step, and every point is projected back into
+    the unit set. **Returns:** `(u_next, state)`."""
+    axes = tuple(range(1, grads.ndim))
+    ok = jnp.isfinite(values) & jnp.all(jnp.isfinite(grads), axis=axes)
+    ok = ok.reshape(ok.shape + (1,) * len(axes))
     updates, state = jax.vmap(optimizer.update)(jnp.where(ok, -grads, 0.0), state, u)
-    return values, jax.vmap(project)(optax.apply_updates(u, updates)), state
+    return jax.vmap(project)(optax.apply_updates(u, updates)), state
 
 
 def _ascent(
@@ -691,7 +753,7 @@ def worst_case(
             "`optimizer` must be an `optax.GradientTransformation` (e.g. "
             f"`optax.adam(0.1)`), got {type(optimizer).__name__}."
         )
-    loss_fn = _loss_function(loss)
+    loss_fn = loss_function(loss, where=" for the ascent path")
     xi0_opt = xi0
     if isinstance(xi0, str):
         _initial_observer(xi0)

@@ -287,6 +287,37 @@ def test_solve_lyapunov_matches_scipy_and_decides_stability():
     assert oks.tolist() == want.tolist() == [True, False, False, True]
 
 
+def test_expm_and_its_reverse_mode_gradient_match_scipy():
+    # One `expm` serves the linear Monte-Carlo path and the finite-horizon exact loss:
+    # its value against `scipy.linalg.expm`, its custom VJP (the Frechet derivative by
+    # the block matrix) against `scipy.linalg.expm_frechet` (Al-Mohy and Higham's
+    # algorithm) entry by entry, small and large norms.
+    from nejax._linear import expm
+
+    rng = np.random.default_rng(3)
+    n = 4
+    C = rng.normal(size=(n, n))
+    grad = jax.jit(jax.grad(lambda A: jnp.sum(C * expm(A))))
+    value = jax.jit(expm)
+    for scale in (1e-3, 1.0, 30.0):
+        A = scale * rng.normal(size=(n, n))
+        want = scipy.linalg.expm(A)
+        error = np.max(np.abs(np.asarray(value(jnp.asarray(A))) - want)) / np.max(np.abs(want))
+        assert error < 1e-13 * max(1.0, scale)
+        reference = np.zeros((n, n))
+        for i in range(n):
+            for j in range(n):
+                E = np.zeros((n, n))
+                E[i, j] = 1.0
+                reference[i, j] = np.sum(C * scipy.linalg.expm_frechet(A, E, compute_expm=False))
+        g = np.asarray(grad(jnp.asarray(A)))
+        assert np.linalg.norm(g - reference) <= 1e-11 * max(1.0, scale) * np.linalg.norm(reference)
+    # Batched, as the linear path uses it.
+    As = rng.normal(size=(3, n, n))
+    want = np.stack([scipy.linalg.expm(a) for a in As])
+    np.testing.assert_allclose(jax.jit(jax.vmap(expm))(jnp.asarray(As)), want, rtol=0, atol=1e-13 * np.max(np.abs(want)))
+
+
 def test_solve_lyapunov_gradient_matches_finite_differences():
     rng = np.random.default_rng(1)
     n = 6

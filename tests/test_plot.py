@@ -56,7 +56,7 @@ def test_osnr_figure_keeps_the_ne_lines_visible():
     assert len(panels) == 10  # one per channel
     ne = 10 * np.log10(np.asarray(nx.scenarios.osnr_ratio(sc.x_star[:, 0], p["n0"], p["Gamma"])))
     for i, ax in enumerate(panels):
-        black = [l for l in ax.get_lines() if l.get_color() == "k"]
+        black = [line for line in ax.get_lines() if line.get_color() == "k"]
         assert len(black) == 1 and np.isclose(black[0].get_ydata()[0], ne[i])
         low, high = ax.get_ylim()
         assert low < ne[i] < high

@@ -155,6 +155,22 @@ def test_losses_match_closed_form():
         nx.integral_time_absolute_error(sol), e0 * (1 - (1 + T) * np.exp(-T)), rtol=1e-6
     )
     assert np.isclose(nx.terminal_error(sol), e0**2 * np.exp(-2 * T), rtol=1e-12)
+    itse = e0**2 * (0.25 - np.exp(-2 * T) * (T / 2 + 0.25))
+    assert np.isclose(nx.integral_time_squared_error(sol), itse, rtol=1e-6)
+    assert set(nx._tune.LOSSES) == {"ise", "itse", "itae", "terminal"}
+
+
+def test_the_loss_is_exact_where_an_exact_form_exists():
+    game, agents = two_agent_game(), order_1_agents(-0.3)
+    kind = nx._tune._loss_kind
+    assert kind(game, agents, "ise", "mean", "auto") == "exact"
+    assert kind(game, agents, "itse", "worst", "auto") == "exact"
+    # ITAE and the terminal error have no quadratic form: simulated.
+    assert kind(game, agents, "itae", "mean", "auto") == "simulated"
+    assert kind(game, agents, nx.terminal_error, "worst", "auto") == "simulated"
+    assert kind(game, agents, "ise", "mean", "simulated") == "simulated"
+    no_model = nx.Agents(order=2, disturbance=nx.disturbance.constant(1), internal_model=False)
+    assert kind(game, no_model, "ise", "mean", "auto") == "simulated"
 
 
 def _order_1_exact_ise(poles, w0s, x0, t1, num_saves):
@@ -202,9 +218,10 @@ def _fd_check(params, value_and_grad):
 
 
 # The order-1 problem; `tune` below runs with the same structure and options, so it
-# reuses this compilation.
+# reuses this compilation. The save grid is fine (dt = 0.0025), so that the trapezoid
+# ISE is within 1e-6 of the exact integral.
 ORDER_1 = dict(
-    t1=6.0, x0=jnp.array([[0.2], [-0.1]]), num_saves=61, rtol=1e-10, atol=1e-10
+    t1=6.0, x0=jnp.array([[0.2], [-0.1]]), num_saves=2401, rtol=1e-10, atol=1e-10
 )
 
 
@@ -270,8 +287,10 @@ def test_gradient_matches_finite_differences_order_2_partial_information():
 # ------------------------------------------------------------------ tune
 
 
-@pytest.fixture(scope="module")
-def tuned():
+@pytest.fixture(scope="module", params=["exact", "simulated"])
+def tuned(request):
+    """The two-agent quadratic game tuned with the exact loss (what `method="auto"`
+    picks for it) and through the simulator."""
     game, agents = two_agent_game(), order_1_agents(-0.3)
 
     def sampler(key):
@@ -286,6 +305,7 @@ def tuned():
         optimizer=optax.adam(0.2),
         validation_size=10,
         progress=False,
+        method="auto" if request.param == "exact" else "simulated",
         **ORDER_1,
     )
     return game, agents, result
@@ -296,9 +316,17 @@ def test_tune_improves_held_out_loss(tuned):
     assert result.loss_history.shape == (25,)
     assert result.failures.shape == (25,) and int(result.failures.sum()) == 0
     assert not bool(result.skipped.any())
+    # The held-out loss is simulated on either path.
     assert float(result.validation_after) < 0.7 * float(result.validation_before)
     assert np.allclose(result.initial_agents.K, agents.broadcast(2).K)
     assert all(np.all(e.real < 0) for e in _eigs(result.agents))
+    assert result.objective == "mean" and result.validation_statistic == "mean"
+    if result.loss_kind == "exact":
+        # Each validation checked the exact loss against the simulated one.
+        assert result.exact_gap.shape == result.validation_history.shape
+        assert np.max(result.exact_gap) < 1e-5  # the trapezoid on dt = 0.0025
+    else:
+        assert result.exact_gap is None
 
 
 
@@ -329,6 +357,7 @@ def test_tune_returns_the_best_validated_iterate_and_warns_when_it_rose(tuned):
             validation_size=10,
             validate_every=2,
             progress=False,
+            method=good.loss_kind,
             **ORDER_1,
         )
     history = dict(zip(bad.validation_steps.tolist(), bad.validation_history.tolist()))
@@ -339,3 +368,148 @@ def test_tune_returns_the_best_validated_iterate_and_warns_when_it_rose(tuned):
     # The returned gains are those of the best step: re-validating them gives its loss.
     if bad.best_step == 0:
         np.testing.assert_array_equal(bad.agents.K, bad.initial_agents.K)
+
+
+# ------------------------------------------------------------------ exact and robust tuning
+
+
+def test_exact_loss_and_gradient_equal_the_simulated_ones_at_the_start():
+    # The same starting point as the finite-difference test: the simulated loss on
+    # the fine grid of ORDER_1 (a compiled program shared with that test) against the
+    # exact one of `nejax.exact_loss`, which `tune` uses for this quadratic game.
+    game, agents = two_agent_game(), order_1_agents(-1.5)
+    params = nx.gain_parameters(agents, 2)
+    params = eqx.tree_at(
+        lambda p: p.observer, params, params.observer + jnp.array([[0.3], [-0.2]])
+    )
+    w0s = jax.random.uniform(jax.random.key(1), (4, 2, 1), minval=-1.0, maxval=1.0)
+    (sim, _), g_sim = nx.tuning_loss_and_grad(params, game, agents, w0s, **ORDER_1)
+    (exact, failed), g_exact = nx.tuning_loss_and_grad(
+        params, game, agents, w0s, method="exact", **ORDER_1
+    )
+    assert int(failed) == 0
+    assert float(exact) == pytest.approx(float(sim), rel=1e-6)
+    g_sim, g_exact = np.asarray(g_sim.observer), np.asarray(g_exact.observer)
+    assert np.linalg.norm(g_exact - g_sim) < 1e-5 * np.linalg.norm(g_sim)
+    # ... and it is the mean of `nejax.exact_loss` at the w(0).
+    quad = nx.exact_loss(
+        game, nx.agents_from_gains(params, agents), t1=ORDER_1["t1"], x0=ORDER_1["x0"]
+    )
+    assert float(exact) == pytest.approx(float(jnp.mean(jax.vmap(quad)(w0s))), rel=1e-12)
+
+
+# A case built so that the mean and the worst case want different gains: with x(0)
+# far from x*, rho(0) = w(0) - K x(0), so a fast observer pays for x(0) in the mean,
+# while the worst corner of W pays more for a slow one.
+ROBUST = dict(ORDER_1, x0=jnp.array([[2.0], [-2.0]]))
+W_ROBUST = nx.Box(jnp.array([[-1.0], [0.5]]), jnp.array([[1.0], [1.5]]))
+
+
+def _robust_tune(objective, steps=40, progress=False):
+    return nx.tune(
+        two_agent_game(),
+        order_1_agents(-0.3),
+        W_ROBUST,
+        steps=steps,
+        key=jax.random.key(0),
+        optimizer=optax.adam(0.2),
+        batch_size=4,
+        validation_size=10,
+        objective=objective,
+        progress=progress,
+        **ROBUST,
+    )
+
+
+def _exact(agents):
+    return nx.exact_loss(two_agent_game(), agents, t1=ROBUST["t1"], x0=ROBUST["x0"])
+
+
+def test_expected_objective_is_the_mean_of_many_exact_losses(capsys):
+    result = _robust_tune("expected", steps=1, progress=True)
+    assert result.loss_kind == "exact" and result.objective == "expected"
+    said = "".join(capsys.readouterr())
+    assert "the exact expectation over W, of the exact 'ise' on [0, 6]" in said
+    assert "no simulation in the gradient" in said
+    assert "validation (exact training, simulated held-out mean)" in said
+    quad = _exact(result.initial_agents)
+    expected = float(result.loss_history[0])
+    assert expected == pytest.approx(float(quad.expectation(W_ROBUST)), rel=1e-12)
+    # Uniform draws (numpy, independent of `Box.sample`): the sample mean of the exact
+    # loss is within 4 standard errors, and that error is small.
+    rng = np.random.default_rng(0)
+    low, high = np.asarray(W_ROBUST.low), np.asarray(W_ROBUST.high)
+    samples = rng.uniform(low, high, size=(200_000,) + low.shape)
+    values = np.asarray(jax.vmap(quad)(samples))
+    error = values.std() / np.sqrt(values.size)
+    assert abs(values.mean() - expected) < 4 * error
+    assert error < 2e-3 * expected
+
+
+def test_worst_objective_lowers_the_worst_case_more_than_the_mean_does():
+    nominal = _robust_tune("mean")
+    robust = _robust_tune("worst")
+    assert robust.loss_kind == "exact" and robust.validation_statistic == "max"
+    assert robust.inner == "vertex_enumeration" and robust.inner_exact
+    game = two_agent_game()
+
+    def worst(agents):
+        return nx.worst_case(game, agents, W_ROBUST, t1=ROBUST["t1"], x0=ROBUST["x0"])
+
+    start, after_nominal, after_robust = (
+        worst(a) for a in (robust.initial_agents, nominal.agents, robust.agents)
+    )
+    assert start.exact and after_robust.exact
+    # Measured: 9.81 at the start, 3.97 after nominal tuning, 2.24 after robust tuning.
+    assert float(after_robust.value) < 0.7 * float(after_nominal.value)
+    assert float(after_nominal.value) < float(start.value)
+    # The result's worst case is the exact one, at a vertex, and the simulation of it
+    # (the validation) agrees.
+    assert float(robust.worst_value) == pytest.approx(float(after_robust.value), rel=1e-9)
+    np.testing.assert_allclose(robust.worst_w0, after_robust.w0)
+    assert float(robust.validation_after) == pytest.approx(float(robust.worst_value), rel=5e-5)
+    assert np.max(robust.exact_gap) < 5e-5  # faster poles: a larger trapezoid error
+    # Each wins its own objective: the nominal gains have the lower expected loss.
+    assert float(_exact(nominal.agents).expectation(W_ROBUST)) < float(
+        _exact(robust.agents).expectation(W_ROBUST)
+    )
+
+
+def test_worst_objective_by_ascent_on_a_non_quadratic_game():
+    a = jnp.array([1.0, -0.5])
+
+    def quartic(i, x):
+        xi = x[i, 0]
+        other = jnp.sum(x[:, 0]) - xi
+        return 0.5 * xi**2 + 0.05 * xi**4 + xi * (0.25 * other - a[i])
+
+    game = nx.Game(quartic, num_agents=2, dim=1)
+    W = nx.Box(-1.0, 1.0)
+    result = nx.tune(
+        game,
+        order_1_agents(-0.5),
+        W,
+        steps=4,
+        key=jax.random.key(0),
+        optimizer=optax.adam(0.2),
+        objective="worst",
+        num_starts=2,
+        validation_size=2,
+        progress=False,
+        t1=3.0,
+        num_saves=31,
+        x0=jnp.array([[0.2], [-0.1]]),
+    )
+    # Not quadratic: simulated, the inner maximum an estimate.
+    assert result.loss_kind == "simulated" and result.exact_gap is None
+    assert result.inner == "projected_ascent" and result.inner_exact is False
+    assert np.all(np.isfinite(np.asarray(result.loss_history)))
+    w = np.asarray(result.worst_w0)
+    assert np.all((w >= -1.0) & (w <= 1.0))
+    assert np.isfinite(float(result.worst_value))
+    # The score ranks by the largest held-out or candidate loss, so it bounds the
+    # candidates' worst; robust tuning lowered the estimated worst case. (After the
+    # 20 warm-up steps the candidates sit at the vertex (-1, 1), loss 2.9376, as
+    # `nx.worst_case(..., method="ascent")` finds from 8 starts x 50 steps.)
+    assert float(result.validation_after) >= float(result.worst_value)
+    assert float(result.worst_value) < 0.8 * result.worst_history[0]

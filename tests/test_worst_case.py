@@ -314,7 +314,7 @@ def test_bad_input():
     with pytest.raises(
         ValueError, match="`loss` must be one of .* for the ascent path"
     ):
-        nx.worst_case(game, agents, W, method="ascent", t1=1.0, loss="itse")
+        nx.worst_case(game, agents, W, method="ascent", t1=1.0, loss="mse")
     with pytest.raises(TypeError, match="`key` must be a PRNG key"):
         nx.worst_case(game, agents, W, key=0)
     quartic = nx.Game(lambda i, x: jnp.sum(x[i] ** 4), num_agents=2)
