@@ -202,6 +202,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="integration strategy (see nejax.montecarlo)",
     )
     p.add_argument(
+        "--dt",
+        type=positive_float,
+        default=None,
+        help="fixed step of the ODE path, no error control (default: adaptive)",
+    )
+    p.add_argument(
         "--chunk-size",
         type=integer(1),
         default=None,

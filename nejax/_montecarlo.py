@@ -53,6 +53,7 @@ def montecarlo(
     solver: Optional[diffrax.AbstractSolver] = None,
     rtol: float = 1e-6,
     atol: float = 1e-8,
+    dt: Optional[RealScalarLike] = None,
     max_steps: int = 100_000,
     divergence_bound: Optional[float] = 1e6,
     x0: Optional[ArrayLike] = None,
@@ -117,6 +118,12 @@ def montecarlo(
       for explicit ones (see `benchmarks/RESULTS.md` for the measurements behind this
       rule).
     - `solver`, `rtol`, `atol`, `max_steps`: the diffrax solve (default `Tsit5`).
+    - `dt`: a fixed step for the ODE path (`diffrax.ConstantStepSize`, no error
+      control: `rtol` and `atol` are then unused, and the error is the solver's
+      truncation error at that step, which the user vouches for). `"auto"` then
+      picks `"batched"` (or `"vmap"` for implicit solvers), never the exact linear
+      path. The step is data: runs with other steps reuse the compilation. Noisy
+      runs take `dt0` instead.
     - `divergence_bound`: as for `simulate`: a trajectory stops with status
       `"diverged"` once a state exceeds `divergence_bound * (1 + max|y(0)| +
       max|x*|)`, or `"left_domain"` once a cost turns NaN/inf; `None` turns it off.
@@ -170,6 +177,7 @@ def montecarlo(
     num_saves = check.integer("num_saves", num_saves, minimum=2)
     rtol, atol = check.tolerances(rtol, atol)
     max_steps = check.integer("max_steps", max_steps, minimum=1)
+    dt = _fixed_step(dt, t1, max_steps, method, noise, plant_disturbance)
     divergence_bound = check.optional_positive("divergence_bound", divergence_bound)
     solver = check.solver(solver) or (
         diffrax.ShARK() if noise is not None else diffrax.Tsit5()
@@ -215,7 +223,7 @@ def montecarlo(
                 game, agents, graphs, mode, rep_graph, graph_key, params, x_star, x0,
                 v0, xi0, estimates0, n=n, chunk_size=chunk_size, num_devices=num_dev,
                 t1=t1, num_saves=num_saves, tol=tol, method=method, solver=solver,
-                rtol=rtol, atol=atol, max_steps=max_steps,
+                rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
                 divergence_bound=divergence_bound, max_linear_size=max_linear_size,
                 perturbation=pert,
             )
@@ -248,7 +256,7 @@ def montecarlo(
 def _problem(
     game, agents, graphs, mode, rep_graph, graph_key, params, x_star, x0, v0, xi0,
     estimates0, *, n, chunk_size, num_devices, t1, num_saves, tol, method, solver,
-    rtol, atol, max_steps, divergence_bound, max_linear_size, perturbation=None,
+    rtol, atol, max_steps, divergence_bound, max_linear_size, perturbation=None, dt=None,
 ) -> tuple[Problem, ClosedLoop, int]:
     """The `Problem` of a run (Nash equilibria found, strategy chosen) and its chunk
     size."""
@@ -259,7 +267,10 @@ def _problem(
     x_star = game.to_profile(x_stars[0])
     state_size = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(template))
     if perturbation is None:
-        method = resolve_method(method, rep_loop, template, solver, state_size, max_linear_size)
+        method = resolve_method(
+            method, rep_loop, template, solver, state_size, max_linear_size,
+            fixed_step=dt is not None,
+        )
     else:  # one SDE (or mismatched ODE) per trajectory: see `_perturbation`
         method = "sde" if perturbation.noise is not None else "vmap"
     if chunk_size is None:
@@ -298,6 +309,7 @@ def _problem(
         else check.to_device(divergence_bound, dtype),
         check_domain=method != "linear" or has_domain(game, x_star, template),
         perturbation=perturbation,
+        dt=None if dt is None else check.to_device(dt, dtype),
     )
     return problem, rep_loop, chunk_size
 
@@ -321,6 +333,30 @@ def _run_chunks(problem, w_all, n, chunk_size, keep_ne_error, ckpt, bar) -> dict
         local[c] = loaded
         bar.update(hi - lo)
     return gather_chunks(local, num_chunks)
+
+
+def _fixed_step(dt, t1, max_steps, method, noise, plant_disturbance) -> Optional[float]:
+    """The checked fixed step `dt` of the nominal ODE path, or None."""
+    if dt is None:
+        return None
+    dt = check.positive("dt", dt)
+    if noise is not None or plant_disturbance is not None:
+        raise ValueError(
+            "`dt` fixes the step of the nominal ODE path; a run with `noise` or a "
+            "`plant_disturbance` takes its step from `dt0` (and `adaptive`)."
+        )
+    if method == "linear":
+        raise ValueError(
+            "`dt` fixes the step of an ODE solve, but `method='linear'` is exact and "
+            "has no step; drop `dt`, or pass `method='batched'` or `'vmap'`."
+        )
+    steps = int(np.ceil(t1 / dt * (1 - 1e-12)))
+    if steps > max_steps:
+        raise ValueError(
+            f"`dt`={dt:g} needs {steps} steps to reach `t1`={t1:g}, more than "
+            f"`max_steps`={max_steps}; raise `max_steps` or the step."
+        )
+    return dt
 
 
 def _disturbances(W, n, key, w_shape) -> tuple[Optional[np.ndarray], int]:

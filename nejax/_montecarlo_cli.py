@@ -64,6 +64,7 @@ def run_montecarlo(args: argparse.Namespace) -> int:
         tol=args.tol,
         num_saves=num_saves,
         method=args.method,
+        dt=args.dt,
         solver=scenario.solver,
         rtol=scenario.rtol,
         atol=scenario.atol,

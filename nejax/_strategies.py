@@ -66,6 +66,8 @@ class Problem(eqx.Module):
     check_domain: bool = eqx.field(static=True, default=True)
     # Noise and disturbance-model mismatch (`nejax._perturbed.Perturbation`), or None.
     perturbation: Any = None
+    # The fixed step of the ODE path (`diffrax.ConstantStepSize`), or None: adaptive.
+    dt: Optional[Array] = None
 
     @property
     def varying(self) -> bool:
@@ -176,6 +178,16 @@ def _outcome(result, event_mask) -> Array:
     return outcome.astype(jnp.int32)
 
 
+def _step_rule(problem: Problem, norm=None):
+    """`(stepsize_controller, dt0)` of the ODE path: the fixed step `problem.dt`, or
+    a PID controller on `rtol`, `atol` (with `norm` for a batch carried in the
+    state)."""
+    if problem.dt is not None:
+        return diffrax.ConstantStepSize(), problem.dt
+    options = {} if norm is None else dict(norm=norm)
+    return diffrax.PIDController(rtol=problem.rtol, atol=problem.atol, **options), None
+
+
 def _diffrax_one(problem: Problem, idx, w):
     loop = loop_for(problem, idx)
     x_star = x_star_for(problem, idx)
@@ -196,15 +208,16 @@ def _diffrax_one(problem: Problem, idx, w):
                 lambda t, y, a, **kw: diverged(y),
             )
         )
+    controller, dt0 = _step_rule(problem)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(loop.vector_field),
         problem.solver,
         ts[0],
         ts[-1],
-        None,
+        dt0,
         y0,
         saveat=saveat,
-        stepsize_controller=diffrax.PIDController(rtol=problem.rtol, atol=problem.atol),
+        stepsize_controller=controller,
         max_steps=problem.max_steps,
         throw=False,
         event=event,
@@ -280,17 +293,16 @@ def _batched_state(problem: Problem, batch):
             return ~jnp.all(size <= bound[None, :])
 
         event = diffrax.Event((any_left, any_diverged))
+    controller, dt0 = _step_rule(problem, norm=_batch_max_rms)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
         problem.solver,
         problem.ts[0],
         problem.ts[-1],
-        None,
+        dt0,
         y0,
         saveat=saveat,
-        stepsize_controller=diffrax.PIDController(
-            rtol=problem.rtol, atol=problem.atol, norm=_batch_max_rms
-        ),
+        stepsize_controller=controller,
         max_steps=problem.max_steps,
         throw=False,
         event=event,
@@ -509,7 +521,9 @@ def has_domain(game: Game, x_star, template) -> bool:
 def _y_scale_jit(template):
     return _y_scale(template)
 
-def resolve_method(method, loop, template, solver, state_size, max_linear_size):
+def resolve_method(method, loop, template, solver, state_size, max_linear_size, fixed_step=False):
+    """The strategy `method` stands for (`"auto"` resolved; a fixed step never
+    resolves to the exact linear path, which has no step)."""
     implicit = isinstance(solver, diffrax.AbstractImplicitSolver)
     if method == "linear":
         if not is_affine(loop, template, key=jax.random.PRNGKey(1234)):
@@ -520,6 +534,6 @@ def resolve_method(method, loop, template, solver, state_size, max_linear_size):
         return "linear"
     if method != "auto":
         return method
-    if state_size <= max_linear_size and is_affine(loop, template, key=jax.random.PRNGKey(1234)):
+    if not fixed_step and state_size <= max_linear_size and is_affine(loop, template, key=jax.random.PRNGKey(1234)):
         return "linear"
     return "vmap" if implicit else "batched"

@@ -333,3 +333,21 @@ def test_a_parameter_sweep_matches_single_runs_and_compiles_once():
         nx.montecarlo(base, agents, nx.Box(-1.0, 1.0), 6, params={"a": prices + 0.5},
                       method=method, **options)
         assert _strategies.run_chunk._cached._cache_size() == before
+
+
+def test_a_fixed_step_converges_to_the_exact_path_and_reuses_the_compilation(
+    sensor, linear_result, monkeypatch
+):
+    """`dt=` integrates with `ConstantStepSize`: on the quadratic sensor game its
+    error against the exact linear path shrinks like the step to the solver's order
+    (Tsit5: 5), and a run with another step compiles nothing new."""
+    counted = eqx.debug.assert_max_traces(_strategies.compute_chunk, max_traces=1)
+    monkeypatch.setattr(_strategies, "compute_chunk", counted)
+    errors = {}
+    for dt in (0.2, 0.1):
+        res = _run(sensor, dt=dt, keep_ne_error=True)
+        assert res.method == "batched" and np.all(res.status == "successful")
+        errors[dt] = np.max(np.abs(res.ne_error - linear_result.ne_error))
+    assert errors[0.1] < 1e-4
+    # Halving the step divides the error by about 2**5 (at least 2**4 here).
+    assert errors[0.2] / errors[0.1] > 16
