@@ -186,22 +186,29 @@ def observer_gain(exosystem: Exosystem, poles: ArrayLike) -> Float[Array, "q dim
     numeric = concrete and not any(isinstance(a, jax.core.Tracer) for a in (S, D))
     xp = np if numeric else jnp
     dtype = S.dtype
-    P, Sx, Dx = (np.asarray(a) for a in (poles, S, D)) if numeric else (poles, S, D)
+    # In numpy the placement runs in float64 even without x64: fast exosystems (the
+    # OSNR pilot tones, poles near -30) are too ill-conditioned for float32.
+    work = np.float64 if numeric else dtype
+    P, Sx, Dx = (
+        (np.asarray(poles), np.asarray(S, work), np.asarray(D, work))
+        if numeric
+        else (poles, S, D)
+    )
     if dim == 1:
-        lam, G = _companion(P, dtype, xp)
+        lam, G = _companion(P, work, xp)
     else:
-        lam, G = _modal(P, dim, dtype, xp)
+        lam, G = _modal(P, dim, work, xp)
     # Solve T S - Lam T = G D for T, via vec(T S) = (S^T (x) I) vec(T).
-    eye = xp.eye(q, dtype=dtype)
+    eye = xp.eye(q, dtype=work)
     op = xp.kron(Sx.T, eye) - xp.kron(eye, lam)
     try:
         T = xp.linalg.solve(op, (G @ Dx).T.reshape(-1)).reshape(q, q).T
-        K = xp.linalg.solve(T, G)
+        K_work = xp.linalg.solve(T, G)
     except np.linalg.LinAlgError:  # numpy only; jnp returns non-finite values
-        K = np.full((q, dim), np.nan)
-    K = to_device(K, dtype)
-    if concrete and not any(isinstance(a, jax.core.Tracer) for a in (S, D)):
-        closed = np.asarray(S) - np.asarray(K) @ np.asarray(D)
+        K_work = np.full((q, dim), np.nan)
+    K = to_device(K_work, dtype)
+    if numeric:
+        closed = Sx - np.asarray(K_work) @ Dx
         want = np.sort_complex(np.asarray(poles, complex))
         if np.all(np.isfinite(closed)):
             got = np.sort_complex(np.linalg.eigvals(closed))

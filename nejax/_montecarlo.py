@@ -95,7 +95,8 @@ def montecarlo(
       trajectory `i` runs on graph `i % G`), or `RandomGraphs(...)` (one seeded random
       connected graph per trajectory).
     - `chunk_size`: trajectories per compiled call (default: `n` split into equal
-      chunks of at most 4096, 16384 on the linear path), rounded up to a multiple of
+      chunks of at most 4096, 16384 on the linear path and 64 for `"batched"` on
+      CPU, where a small chunk stays in cache), rounded up to a multiple of
       the devices with at least two trajectories per device; the last chunk is
       padded, so every chunk reuses one compilation. See `key` for what it may
       change.
@@ -274,7 +275,7 @@ def _problem(
     else:  # one SDE (or mismatched ODE) per trajectory: see `_perturbation`
         method = "sde" if perturbation.noise is not None else "vmap"
     if chunk_size is None:
-        largest = 16384 if method == "linear" else 4096
+        largest = _default_chunk(method)
         chunk_size = -(-n // -(-n // largest))  # equal chunks of at most `largest`
     # A whole number of trajectories per device, and at least two: XLA compiles a batch
     # of one to a different program, whose roundoff differs in the last digits.
@@ -312,6 +313,20 @@ def _problem(
         dt=None if dt is None else check.to_device(dt, dtype),
     )
     return problem, rep_loop, chunk_size
+
+
+# On CPU a batched chunk of 64 trajectories keeps the solver's stage buffers in cache:
+# 1.6-1.8x the throughput of 1024 (`benchmarks/chunk_size.py`, RESULTS.md).
+BATCHED_CPU_CHUNK = 64
+
+
+def _default_chunk(method: str) -> int:
+    """The largest chunk `montecarlo` makes by default for `method`."""
+    if method == "linear":
+        return 16384
+    if method == "batched" and jax.default_backend() == "cpu":
+        return BATCHED_CPU_CHUNK
+    return 4096
 
 
 def _run_chunks(problem, w_all, n, chunk_size, keep_ne_error, ckpt, bar) -> dict:

@@ -55,9 +55,15 @@ def save_figure(fig, out_dir: Union[str, os.PathLike], name: str) -> list[str]:
     """Write `name.png` (200 dpi) and `name.pdf` into `out_dir`; returns the names."""
     out = Path(out_dir)
     files = []
-    for suffix, options in ((".png", dict(dpi=200)), (".pdf", {})):
-        fig.savefig(out / f"{name}{suffix}", **options)
-        files.append(f"{name}{suffix}")
+    engine = fig.get_layout_engine()
+    try:
+        for suffix, options in ((".png", dict(dpi=200)), (".pdf", {})):
+            fig.savefig(out / f"{name}{suffix}", **options)
+            files.append(f"{name}{suffix}")
+            # The layout the first file computed holds for the second: not redone.
+            fig.set_layout_engine("none")
+    finally:
+        fig.set_layout_engine(engine)
     return files
 
 

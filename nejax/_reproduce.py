@@ -144,25 +144,103 @@ def _checks(name: str, runs: dict[str, dict]) -> list[tuple[str, bool]]:
     return out
 
 
-def _figures(name, scenario, solutions, out: pathlib.Path) -> list[str]:
+def _figure_stems(name: str, has_graph: bool) -> list[str]:
+    """The file stems of a scenario's figures: its own, then its graph's."""
+    if not has_graph:
+        return [name]
+    return [name, "osnr_graph" if name.startswith("osnr") else "sensor_graph"]
+
+
+def _figure_job(name, scenario, solutions, out: pathlib.Path) -> tuple:
+    """The arguments of `_figures` as numpy data, which pickles cheaply (the scenario
+    itself holds the user's cost closures, which do not pickle)."""
+    import jax
+
+    def host(tree):
+        return jax.tree_util.tree_map(np.asarray, tree)
+
+    osnr = None
+    if name.startswith("osnr"):
+        osnr = (np.asarray(scenario.params["n0"]), np.asarray(scenario.params["Gamma"]))
+    return name, host(solutions), osnr, scenario.graph, out
+
+
+def _figures(name, solutions, osnr, graph, out: pathlib.Path) -> list[str]:
     """Write the scenario's figure (and its graph's) as PNG and PDF; returns the file
-    stems."""
+    stems. `osnr` is `(n0, Gamma)` for the OSNR scenarios, else None."""
+    import matplotlib
+
+    matplotlib.use("Agg")
     from ._plot import plot_graph, plot_osnr, plot_sensor, save_figure
 
     title = FIGURE_TITLES.get(name, name)
-    if name.startswith("osnr"):
-        p = scenario.params
-        fig = plot_osnr(solutions, np.asarray(p["n0"]), np.asarray(p["Gamma"]), title=title)
+    if osnr is not None:
+        fig = plot_osnr(solutions, *osnr, title=title)
     else:
         fig = plot_sensor(solutions, title=title)
+    stems = _figure_stems(name, graph is not None)
     save_figure(fig, out, name)
-    stems = [name]
-    if scenario.graph is not None:
-        stem = "osnr_graph" if name.startswith("osnr") else "sensor_graph"
-        label = "Random communication graph $G_c$" if name.startswith("osnr") else "Sensor graph $G_c$"
-        save_figure(plot_graph(scenario.graph, title=label), out, stem)
-        stems.append(stem)
+    if graph is not None:
+        label = "Random communication graph $G_c$" if osnr is not None else "Sensor graph $G_c$"
+        save_figure(plot_graph(graph, title=label), out, stems[1])
     return stems
+
+
+def _import_plotting() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from . import _plot  # noqa: F401
+
+
+class _FigureProcess:
+    """Draws the figures in a second process while the next scenario compiles and
+    runs (drawing is as long as a warm scenario's solve; matplotlib holds the GIL, so
+    a thread would not overlap). Falls back to drawing here if the process fails."""
+
+    def __init__(self):
+        import concurrent.futures
+        import multiprocessing
+
+        # `spawn`: forking a process that runs XLA's threads is unsafe.
+        self._pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context("spawn")
+        )
+        self._jobs: dict[str, tuple] = {}
+        self._futures: dict[str, Any] = {}
+        try:  # start the process and its imports now, while the first scenario runs
+            self._pool.submit(_import_plotting)
+        except RuntimeError:
+            pass
+
+    def submit(self, job: tuple) -> None:
+        self._jobs[job[0]] = job
+        try:
+            self._futures[job[0]] = self._pool.submit(_figures, *job)
+        except RuntimeError:  # the pool broke or cannot start a process
+            self._futures[job[0]] = None
+
+    def wait(self) -> dict[str, Optional[BaseException]]:
+        """Every submitted scenario's error while drawing, or None."""
+        import concurrent.futures.process
+
+        errors = {}
+        for name, future in self._futures.items():
+            try:
+                if future is None:
+                    raise concurrent.futures.process.BrokenProcessPool
+                future.result()
+                errors[name] = None
+            except concurrent.futures.process.BrokenProcessPool:
+                try:
+                    _figures(*self._jobs[name])
+                    errors[name] = None
+                except Exception as error:  # noqa: BLE001 - reported by the caller
+                    errors[name] = error
+            except Exception as error:  # noqa: BLE001 - reported by the caller
+                errors[name] = error
+        self._pool.shutdown()
+        return errors
 
 
 def run_reproduce(args: argparse.Namespace) -> int:
@@ -172,9 +250,6 @@ def run_reproduce(args: argparse.Namespace) -> int:
     **Returns:** 0 when every scenario ran and matched the paper's qualitative
     claims, 1 otherwise (2 for an unknown scenario name).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     from . import __version__
     from ._scenarios import get, NAMES
 
@@ -193,6 +268,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
     summary: dict[str, Any] = {"nejax_version": __version__, "scenarios": {}}
     report: dict[str, dict] = {}
     failures: list[str] = []
+    drawing = _FigureProcess()
     for k, name in enumerate(names, 1):
         print(f"[{k}/{len(names)}] {name}", flush=True)
         t_start = time.perf_counter()
@@ -229,7 +305,8 @@ def run_reproduce(args: argparse.Namespace) -> int:
             }
             checks = _checks(name, runs)
             failures += [f"{name}: check failed: {text}" for text, ok in checks if not ok]
-            files = _figures(name, scenario, solutions, out)
+            drawing.submit(_figure_job(name, scenario, solutions, out))
+            files = _figure_stems(name, scenario.graph is not None)
             extra = {}
             if name.startswith("osnr"):
                 extra["max_total_power"] = {
@@ -246,15 +323,21 @@ def run_reproduce(args: argparse.Namespace) -> int:
                 checks=checks, files=files, seconds=seconds, compile_seconds=watch.compile_s,
                 **extra,
             )
-            print(f"    figures: {', '.join(f + '.png/.pdf' for f in files)}", flush=True)
             print(
                 f"    {name}: {seconds:.1f} s in all ({watch.compile_s:.1f} s compiling, "
-                f"{watch.run_s:.1f} s simulating, {seconds - watch.total_s:.1f} s figures)",
+                f"{watch.run_s:.1f} s simulating); figures "
+                f"{', '.join(f + '.png/.pdf' for f in files)} drawn in the background",
                 flush=True,
             )
         except Exception as error:  # noqa: BLE001 - reported, then the exit code says so
             failures.append(f"{name}: {type(error).__name__}: {error}")
             print(f"    FAILED: {type(error).__name__}: {error}", file=sys.stderr, flush=True)
+    t_wait = time.perf_counter()
+    for name, error in drawing.wait().items():
+        if error is not None:
+            failures.append(f"{name}: figures: {type(error).__name__}: {error}")
+            print(f"    FAILED: {name} figures: {error}", file=sys.stderr, flush=True)
+    print(f"figures done {time.perf_counter() - t_wait:.1f} s after the last scenario", flush=True)
     total = time.perf_counter() - start
     (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
     (out / "REPORT.md").write_text(_report_markdown(summary, report, failures, total))

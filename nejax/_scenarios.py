@@ -150,6 +150,13 @@ def tail_fluctuation(actions: ArrayLike, fraction: float = 0.1) -> float:
 
 
 def _information(information: str) -> bool:
+    """Checks `information` (and float64, which every scenario's tolerances need)."""
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(
+            "The paper's scenarios need float64 (their tolerances and the OSNR "
+            "equilibrium are below float32's resolution); call "
+            "`jax.config.update(\"jax_enable_x64\", True)` right after importing jax."
+        )
     if information not in ("full", "partial"):
         raise ValueError(
             f"`information` must be 'full' or 'partial', got {information!r}."

@@ -184,3 +184,33 @@ def test_disturbance_errors():
     cpoles = jnp.array([-1 + 1j, -1 - 1j, -2 + 0.5j, -2 - 0.5j])
     with pytest.raises(ValueError, match="conjugate pairing must be known at trace time"):
         jax.jit(lambda p: observer_gain(exo2, p))(cpoles)
+
+
+
+def test_pole_placement_and_scenarios_without_x64():
+    # Without `jax_enable_x64` the fast OSNR observers are still placed (the
+    # placement runs in float64 in numpy; only the gain is cast to float32), and the
+    # paper's scenarios, whose tolerances need float64, say so.
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np, nejax as nx\n"
+        "exo = nx.disturbance.bias_and_tones([2 * np.pi * 10.0])\n"
+        "K = nx.disturbance.observer_gain(exo, [-30.0, -31.0, -32.0])\n"
+        "closed = np.asarray(exo.S, float) - np.asarray(K, float) @ np.asarray(exo.D, float)\n"
+        "print(K.dtype, *np.sort(np.linalg.eigvals(closed).real))\n"
+        "try:\n"
+        "    nx.scenarios.get('osnr_full')\n"
+        "except RuntimeError as error:\n"
+        "    print(error)\n"
+    )
+    env = dict(os.environ, JAX_ENABLE_X64="0")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    first, message = proc.stdout.splitlines()[:2]
+    dtype, *eigs = first.split()
+    assert dtype == "float32"
+    np.testing.assert_allclose(np.asarray(eigs, float), [-32.0, -31.0, -30.0], rtol=1e-3)
+    assert "The paper's scenarios need float64" in message and "jax_enable_x64" in message
