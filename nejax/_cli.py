@@ -208,6 +208,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="fixed step of the ODE path, no error control (default: adaptive)",
     )
     p.add_argument(
+        "--accuracy",
+        type=positive_float,
+        default=None,
+        help="choose the tolerance for this error of the outputs (a pilot on the first "
+        "chunk; default: the scenario's rtol and atol)",
+    )
+    p.add_argument(
         "--chunk-size",
         type=integer(1),
         default=None,

@@ -54,6 +54,7 @@ def montecarlo(
     rtol: float = 1e-6,
     atol: float = 1e-8,
     dt: Optional[RealScalarLike] = None,
+    accuracy: Optional[float] = None,
     max_steps: int = 100_000,
     divergence_bound: Optional[float] = 1e6,
     x0: Optional[ArrayLike] = None,
@@ -125,6 +126,17 @@ def montecarlo(
       picks `"batched"` (or `"vmap"` for implicit solvers), never the exact linear
       path. The step is data: runs with other steps reuse the compilation. Noisy
       runs take `dt0` instead.
+    - `accuracy`: choose the tolerance for this error instead of `rtol`/`atol`: the
+      largest error accepted in the reported NE-error curves and final actions. The
+      first chunk is solved at `rtol = atol = accuracy / 1000` as a reference and
+      then at candidate tolerances (each solve reuses the one compilation: the
+      tolerances are data) until its largest error against the reference lies in
+      `[accuracy / 100, accuracy / 10]` or 6 candidates were tried; the run then uses
+      the loosest candidate within `accuracy / 10` (`result.step` says which, and
+      the error measured). The factor 10 is a margin for the other chunks, whose
+      step sequences differ: a pilot, not a guarantee for every trajectory. It costs
+      up to 7 extra solves of one chunk, and does nothing on the linear path, which
+      is exact.
     - `divergence_bound`: as for `simulate`: a trajectory stops with status
       `"diverged"` once a state exceeds `divergence_bound * (1 + max|y(0)| +
       max|x*|)`, or `"left_domain"` once a cost turns NaN/inf; `None` turns it off.
@@ -179,6 +191,7 @@ def montecarlo(
     rtol, atol = check.tolerances(rtol, atol)
     max_steps = check.integer("max_steps", max_steps, minimum=1)
     dt = _fixed_step(dt, t1, max_steps, method, noise, plant_disturbance)
+    accuracy = _accuracy(accuracy, dt, noise, plant_disturbance)
     divergence_bound = check.optional_positive("divergence_bound", divergence_bound)
     solver = check.solver(solver) or (
         diffrax.ShARK() if noise is not None else diffrax.Tsit5()
@@ -234,6 +247,9 @@ def montecarlo(
                 w_all = np.asarray(sample_w(W, w_key, n, w_shape))
             else:
                 w_all = explicit
+            step = _step_summary(problem)
+            if accuracy is not None and problem.method in ("batched", "vmap"):
+                problem, step = _match_accuracy(problem, w_all, n, chunk_size, accuracy)
             ckpt = None
             if checkpoint_dir is not None:
                 run = dict(
@@ -250,7 +266,8 @@ def montecarlo(
     finally:
         bar.close()
     return _assemble(
-        problem, chunks, n, chunk_size, w_all, graphs, graph_key, time.perf_counter() - start
+        problem, chunks, n, chunk_size, w_all, graphs, graph_key,
+        time.perf_counter() - start, step,
     )
 
 
@@ -372,6 +389,91 @@ def _fixed_step(dt, t1, max_steps, method, noise, plant_disturbance) -> Optional
             f"`max_steps`={max_steps}; raise `max_steps` or the step."
         )
     return dt
+
+
+def _accuracy(accuracy, dt, noise, plant_disturbance) -> Optional[float]:
+    """The checked `accuracy` target, or None."""
+    if accuracy is None:
+        return None
+    accuracy = check.positive("accuracy", accuracy)
+    if not 1e-10 <= accuracy <= 1e-1:
+        raise ValueError(
+            f"`accuracy` must lie in [1e-10, 0.1], got {accuracy:g}: its reference "
+            "solve runs 1000x tighter, and float64 solves do not get reliably below "
+            "1e-13."
+        )
+    if dt is not None:
+        raise ValueError(
+            "`accuracy` chooses the tolerance of an adaptive solve; with a fixed step "
+            "`dt` there is none: drop one of them."
+        )
+    if noise is not None or plant_disturbance is not None:
+        raise ValueError(
+            "`accuracy` is for the nominal ODE path; a run with `noise` or a "
+            "`plant_disturbance` sets its step with `dt0` (and `adaptive`)."
+        )
+    return accuracy
+
+
+def _step_summary(problem: Problem) -> Optional[dict]:
+    """`MonteCarloResult.step` of a run whose step rule was not tuned."""
+    if problem.method not in ("batched", "vmap"):
+        return None
+    if problem.dt is not None:
+        return dict(dt=float(problem.dt))
+    return dict(rtol=float(problem.rtol), atol=float(problem.atol))
+
+
+ACCURACY_MARGIN = 10.0
+
+
+def _match_accuracy(problem, w_all, n, chunk_size, accuracy) -> tuple[Problem, dict]:
+    """`problem` with `rtol = atol` chosen so that the first chunk's outputs (NE-error
+    curves and final actions) are within `accuracy` of a solve 1000x tighter."""
+    hi = min(n, chunk_size)
+    dtype = problem.ts.dtype
+
+    def with_tolerance(tol):
+        tolerance = check.to_device(tol, dtype)
+        return dataclasses.replace(problem, rtol=tolerance, atol=tolerance)
+
+    def outputs(tol):
+        out = _chunk(with_tolerance(tol), w_all, 0, hi, chunk_size, None)
+        ok = (out["result"][:hi] == SUCCESS) & (out["outcome"][:hi] == 0)
+        return out, ok
+
+    # The other chunks take other step sequences: their errors measured 3-8x the first
+    # chunk's (`benchmarks/accuracy.py`), hence the margin.
+    target = accuracy / ACCURACY_MARGIN
+    ref, ref_ok = outputs(accuracy * 1e-3)
+    tol, tried = target, {}
+    for _ in range(6):
+        out, ok = outputs(tol)
+        live = ok & ref_ok
+        if not np.any(live):
+            break
+        tried[tol] = max(
+            float(np.max(np.abs(out[k][:hi][live] - ref[k][:hi][live])))
+            for k in ("ne_error", "final_actions")
+        )
+        if 0.1 * target <= tried[tol] <= target:
+            break
+        met = [t for t, error in tried.items() if error <= target]
+        failed = [t for t, error in tried.items() if error > target]
+        if met and failed:  # bracketed: bisect in log space
+            tol = float(np.sqrt(max(met) * min(failed)))
+        else:  # the global error is roughly proportional to the tolerance
+            ratio = 0.5 * target / max(tried[tol], 1e-300)
+            tol = float(np.clip(tol * ratio, tol / 1e3, min(tol * 1e3, 1e-2)))
+        if any(np.isclose(tol, t, rtol=1e-2, atol=0.0) for t in tried):
+            break
+    met = [t for t, error in tried.items() if error <= target]
+    # The loosest tolerance that met the target, else the tightest one tried.
+    tol = max(met) if met else min(tried, default=accuracy * 1e-3)
+    step = dict(
+        rtol=tol, atol=tol, accuracy=accuracy, measured_error=tried.get(tol, float("nan"))
+    )
+    return with_tolerance(tol), step
 
 
 def _disturbances(W, n, key, w_shape) -> tuple[Optional[np.ndarray], int]:
@@ -637,7 +739,7 @@ def _fingerprint(loop: ClosedLoop, problem: Problem, w_all, run: dict) -> str:
     return fp.hexdigest()
 
 
-def _assemble(problem, chunks, n, chunk_size, w_all, graphs, graph_key, wall):
+def _assemble(problem, chunks, n, chunk_size, w_all, graphs, graph_key, wall, step=None):
     num_chunks = len(chunks)
     order = range(num_chunks)
     per_names = [k for k in chunks[0] if not k.startswith("chunk_")]
@@ -682,4 +784,5 @@ def _assemble(problem, chunks, n, chunk_size, w_all, graphs, graph_key, wall):
         graph_key=graph_key,
         wall_time=float(wall),
         noise_statistics=noise_statistics,
+        step=step,
     )

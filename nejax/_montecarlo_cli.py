@@ -65,6 +65,7 @@ def run_montecarlo(args: argparse.Namespace) -> int:
         num_saves=num_saves,
         method=args.method,
         dt=args.dt,
+        accuracy=args.accuracy,
         solver=scenario.solver,
         rtol=scenario.rtol,
         atol=scenario.atol,

@@ -85,6 +85,9 @@ class MonteCarloResult(eqx.Module):
       spent.
     - `noise_statistics`: with `noise`, a `nejax.NoiseStatistics` (mean-square NE
       error over time with its standard error, stationary RMS); else `None`.
+    - `step`: the step rule of an ODE run: `{"rtol", "atol"}` (adaptive, with
+      `"accuracy"` and the pilot's `"measured_error"` when the tolerance was chosen
+      for `accuracy=`) or `{"dt"}` (fixed); `None` for the linear path and SDEs.
     """
 
     w0: np.ndarray
@@ -106,6 +109,7 @@ class MonteCarloResult(eqx.Module):
     graph_key: Optional[np.ndarray]
     wall_time: float = eqx.field(static=True)
     noise_statistics: Optional[Any] = None  # a `NoiseStatistics` for a noisy run
+    step: Optional[dict] = eqx.field(static=True, default=None)  # the step rule used
 
     @property
     def num_trajectories(self) -> int:
@@ -249,6 +253,8 @@ class MonteCarloResult(eqx.Module):
         np.savez(out / "results.npz", **arrays)
         summary = self.summary().to_dict()
         summary["wall_time_s"] = self.wall_time
+        if self.step is not None:
+            summary["step"] = self.step
         if noise is not None:
             summary["noise"] = {
                 "burn_in": noise.burn_in,

@@ -351,3 +351,22 @@ def test_a_fixed_step_converges_to_the_exact_path_and_reuses_the_compilation(
     assert errors[0.1] < 1e-4
     # Halving the step divides the error by about 2**5 (at least 2**4 here).
     assert errors[0.2] / errors[0.1] > 16
+
+
+@pytest.mark.parametrize("accuracy", [1e-4, 1e-7])
+def test_accuracy_chooses_a_tolerance_whose_error_is_the_one_asked(
+    sensor, linear_result, accuracy
+):
+    """`accuracy=` picks `rtol = atol` by a pilot on the first chunk (here the whole
+    run): the error of the outputs against the exact linear path is within the
+    pilot's target `accuracy / 10`, and not orders of magnitude below it."""
+    res = _run(sensor, method="batched", accuracy=accuracy, keep_ne_error=True)
+    error = max(
+        np.max(np.abs(res.ne_error - linear_result.ne_error)),
+        np.max(np.abs(res.final_actions - linear_result.final_actions)),
+    )
+    assert res.step["accuracy"] == accuracy and res.step["rtol"] == res.step["atol"]
+    assert accuracy / 1000 < error <= accuracy / 10
+    # The pilot's own estimate of the error is the error.
+    np.testing.assert_allclose(res.step["measured_error"], error, rtol=0.2)
+    assert _run(sensor, method="batched").step == {"rtol": 1e-6, "atol": 1e-8}
