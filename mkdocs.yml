@@ -129,6 +129,9 @@ nav:
       - Sensor network: notebooks/02_sensor_network.ipynb
       - OSNR game: notebooks/03_osnr_game.ipynb
       - Gain tuning: notebooks/04_gain_tuning.ipynb
+      - Your own game: notebooks/05_your_own_game.ipynb
+      - Robustness: notebooks/06_robustness.ipynb
+      - Worst cases and robust tuning: notebooks/07_robust_tuning.ipynb
   - API reference:
       - Overview: api/index.md
       - Games: api/game.md
