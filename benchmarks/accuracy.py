@@ -14,16 +14,15 @@ import argparse
 import os
 import time
 
+from _pin import pin_to_cores
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     parser.add_argument("--n", type=int, default=1024)
     parser.add_argument("--cores", default="1")
     args = parser.parse_args()
-    cores = [int(c) for c in args.cores.split(",")]
-    os.sched_setaffinity(0, cores)  # before jax starts its threads
-    if len(cores) == 1:
-        os.environ["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false"
+    cores = pin_to_cores(args.cores)  # before jax starts its threads
     import jax
 
     jax.config.update("jax_enable_x64", True)

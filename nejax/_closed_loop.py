@@ -9,7 +9,7 @@ import numpy as np
 
 from ._agent import Agents
 from ._custom_types import Array, ArrayLike, Float
-from ._game import as_profile, Game, own_gradients
+from ._game import as_profile, cost_values, Game, own_gradients, pseudo_gradient
 from ._graph import apply_laplacian, Graph, is_connected
 from ._validate import to_device
 
@@ -338,6 +338,45 @@ class ClosedLoop(eqx.Module):
             # With w = 0 and xi = 0, observer_error is -K v^{r-1}.
             state = eqx.tree_at(lambda s: s.observer, state, self.observer_error(state))
         return eqx.tree_at(lambda s: s.estimates, state, est, is_leaf=lambda x: x is None)
+
+
+# The stop conditions `simulate` and `montecarlo` share (diffrax events).
+
+
+def state_scale(*trees) -> Array:
+    """$1 + \max|y|$ over every array of `trees` (the divergence bound's scale)."""
+    leaves = jax.tree_util.tree_leaves(trees)
+    return 1.0 + jnp.max(jnp.stack([jnp.max(jnp.abs(v), initial=0.0) for v in leaves]))
+
+
+def left_domain(game: Game, state: LoopState) -> Array:
+    """Whether some cost is not finite at the state's actions."""
+    x = game.to_profile(game.padded_to_flat(state.actions))
+    return ~jnp.all(jnp.isfinite(cost_values(game, x)))
+
+
+def diverged(state: LoopState, bound) -> Array:
+    """Whether some entry of the state exceeds `bound` in magnitude (or is NaN)."""
+    size = jnp.stack(
+        [jnp.max(jnp.abs(v), initial=0.0) for v in jax.tree_util.tree_leaves(state)]
+    )
+    return ~jnp.all(size <= bound)
+
+
+def stop_conditions(game: Game, bound):
+    """`(left_domain(y), diverged(y))` on a `LoopState` for `diffrax.Event`, or
+    `None` when `bound` is (no stop conditions)."""
+    if bound is None:
+        return None
+    return (lambda y: left_domain(game, y)), (lambda y: diverged(y, bound))
+
+
+def initial_actions_ok(game: Game, state: LoopState) -> Array:
+    """Whether the costs and the pseudo-gradient are finite at the initial actions."""
+    x0 = game.to_profile(game.padded_to_flat(state.actions))
+    return jnp.all(jnp.isfinite(cost_values(game, x0))) & jnp.all(
+        jnp.isfinite(pseudo_gradient(game, x0))
+    )
 
 
 def _is_traced(x) -> bool:

@@ -256,3 +256,26 @@ def apply_laplacian(graph: Graph, values: Float[Array, "nodes ..."]) -> Array:
     w = graph.weights.reshape((-1,) + (1,) * (values.ndim - 1))
     diff = w * (values[graph.senders] - values[graph.receivers])
     return jax.ops.segment_sum(diff, graph.senders, num_segments=n)
+
+
+def check_graphs(graphs: Graph, num_agents: int) -> None:
+    """Checks one graph or a `Graph.stack` batch passed as `graphs` for a game of
+    `num_agents` agents: one node per agent and, when concrete, every graph
+    connected (partial information needs it)."""
+    if graphs.num_nodes != num_agents:
+        raise ValueError(
+            f"`graphs` have {graphs.num_nodes} nodes but the game has {num_agents} "
+            "agents; use graphs with one node per agent."
+        )
+    adjacency = graphs.adjacency
+    if check.is_traced(adjacency):
+        return
+    batch = np.asarray(adjacency).reshape((-1,) + adjacency.shape[-2:])
+    for k, a in enumerate(batch):
+        if not is_connected(Graph(a)):
+            which = "`graphs`" if adjacency.ndim == 2 else f"`graphs`: graph {k}"
+            raise ValueError(
+                f"{which} is disconnected: partial information needs a connected "
+                "communication graph; add edges or use full information "
+                "(`graphs=None`)."
+            )

@@ -97,7 +97,7 @@ def montecarlo(
       connected graph per trajectory).
     - `chunk_size`: trajectories per compiled call (default: `n` split into equal
       chunks of at most 4096, 16384 on the linear path and 64 for `"batched"` on
-      CPU, where a small chunk stays in cache), rounded up to a multiple of
+      CPU, measured faster there), rounded up to a multiple of
       the devices with at least two trajectories per device; the last chunk is
       padded, so every chunk reuses one compilation. See `key` for what it may
       change.
@@ -332,8 +332,8 @@ def _problem(
     return problem, rep_loop, chunk_size
 
 
-# On CPU a batched chunk of 64 trajectories keeps the solver's stage buffers in cache:
-# 1.6-1.8x the throughput of 1024 (`benchmarks/chunk_size.py`, RESULTS.md).
+# On CPU a batched chunk of 64 trajectories had 1.7-1.8x the throughput of 1024
+# (`benchmarks/chunk_size.py`, RESULTS.md).
 BATCHED_CPU_CHUNK = 64
 
 
@@ -442,8 +442,8 @@ def _match_accuracy(problem, w_all, n, chunk_size, accuracy) -> tuple[Problem, d
         ok = (out["result"][:hi] == SUCCESS) & (out["outcome"][:hi] == 0)
         return out, ok
 
-    # The other chunks take other step sequences: their errors measured 3-8x the first
-    # chunk's (`benchmarks/accuracy.py`), hence the margin.
+    # The other chunks take other step sequences: without a margin the whole run's
+    # error measured 3-8x the accuracy asked (`benchmarks/accuracy.py`).
     target = accuracy / ACCURACY_MARGIN
     ref, ref_ok = outputs(accuracy * 1e-3)
     tol, tried = target, {}

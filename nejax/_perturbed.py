@@ -61,10 +61,17 @@ from jax.flatten_util import ravel_pytree
 import jax.numpy as jnp
 
 from . import _validate as check
-from ._closed_loop import ClosedLoop, LoopState
+from ._closed_loop import (
+    ClosedLoop,
+    initial_actions_ok,
+    LoopState,
+    state_scale,
+    stop_conditions,
+)
 from ._custom_types import Array
 from ._mismatch import model_plant, Plant, plant_initial_state, resolve_plant
 from ._noise import check_noise, diffusion_matrix, Noise, noise_size, top_injection
+from ._solution import outcome_code
 
 
 STEP_SAFETY = 0.2
@@ -302,50 +309,6 @@ def solve(
     return sol, sol.ys[0], final, step_dt
 
 
-def stop_events(game, bound):
-    """`simulate`'s stop conditions on a `LoopState`: a cost not finite at the actions
-    (left the domain) and a state beyond `bound` (diverged); `None` when `bound` is."""
-    if bound is None:
-        return None
-    from ._game import cost_values
-
-    def left_domain(y):
-        x = game.to_profile(game.padded_to_flat(y.actions))
-        return ~jnp.all(jnp.isfinite(cost_values(game, x)))
-
-    def diverged(y):
-        size = jnp.stack(
-            [jnp.max(jnp.abs(v), initial=0.0) for v in jax.tree_util.tree_leaves(y)]
-        )
-        return ~jnp.all(size <= bound)
-
-    return left_domain, diverged
-
-
-def state_scale(y: LoopState, w_plant: Array) -> Array:
-    """$1 + \\max|y(0)|$ over the state and the plant exosystem's initial state."""
-    leaves = jax.tree_util.tree_leaves((y, w_plant))
-    return 1.0 + jnp.max(jnp.stack([jnp.max(jnp.abs(v), initial=0.0) for v in leaves]))
-
-
-def outcome_of(result, event_mask):
-    """`Solution.outcome` from diffrax's result and the events that fired."""
-    from ._solution import (
-        OUTCOME_DIVERGED,
-        OUTCOME_LEFT_DOMAIN,
-        OUTCOME_SOLVER,
-        OUTCOME_SUCCESSFUL,
-    )
-
-    ok = result == diffrax.RESULTS.successful
-    outcome = jnp.where(ok, OUTCOME_SUCCESSFUL, OUTCOME_SOLVER)
-    if event_mask is not None:
-        domain_hit, diverged_hit = event_mask
-        outcome = jnp.where(diverged_hit, OUTCOME_DIVERGED, outcome)
-        outcome = jnp.where(domain_hit, OUTCOME_LEFT_DOMAIN, outcome)
-    return outcome.astype(jnp.int32)
-
-
 @eqx.filter_jit
 def simulate_solve(
     loop: ClosedLoop,
@@ -370,7 +333,6 @@ def simulate_solve(
     plant initial state)`. Returns the `Solution` (its `disturbance` and `exosystem`
     are the plant's, its `stats` hold the fixed step `"dt"`, NaN when adaptive) and
     whether the costs are finite at the initial actions."""
-    from ._game import cost_values, pseudo_gradient
     from ._progress import announce_compilation
     from ._simulate import solution_from_states  # the package's one Solution builder
 
@@ -388,7 +350,7 @@ def simulate_solve(
     bound = None
     if divergence_bound is not None:
         bound = divergence_bound * (state_scale(y0, w_plant) + jnp.max(jnp.abs(x_star)))
-    events = stop_events(game, bound)
+    events = stop_conditions(game, bound)
     if dt0 is not None:
         pert = eqx.tree_at(lambda p: p.dt0, pert, jnp.asarray(dt0, ts.dtype), is_leaf=lambda x: x is None)
     sol, ys, _, step = solve(
@@ -397,11 +359,8 @@ def simulate_solve(
         max_steps=max_steps, adjoint=adjoint, throw=throw, events=events,
         intervals=ts.shape[0] - 1 if relative else None,
     )
-    outcome = outcome_of(sol.result, sol.event_mask if events is not None else None)
-    x0 = game.to_profile(game.padded_to_flat(y0.actions))
-    x0_ok = jnp.all(jnp.isfinite(cost_values(game, x0))) & jnp.all(
-        jnp.isfinite(pseudo_gradient(game, x0))
-    )
+    outcome = outcome_code(sol.result, sol.event_mask if events is not None else None)
+    x0_ok = initial_actions_ok(game, y0)
     stats = dict(sol.stats, dt=step)
     solution = solution_from_states(
         loop, sol.ts[0], ys, x_star, sol.result, stats, outcome=outcome
@@ -454,7 +413,7 @@ def montecarlo_batch(problem, batch):
         if problem.divergence_bound is not None:
             scale = state_scale(y0, wi) + jnp.max(jnp.abs(problem.x_stars))
             bound = problem.divergence_bound * scale
-        events = stop_events(loop.game, bound)
+        events = stop_conditions(loop.game, bound)
         if events is not None and not problem.check_domain:
             events = (lambda y: jnp.asarray(False), events[1])
         sol, ne, y1, _ = solve(
@@ -470,7 +429,7 @@ def montecarlo_batch(problem, batch):
             consensus=jnp.linalg.norm(_consensus_vector(loop, y1)),
             actions=_final_actions(loop, y1),
             code=jnp.asarray(sol.result._value, jnp.int32),
-            outcome=outcome_of(sol.result, sol.event_mask if events is not None else None),
+            outcome=outcome_code(sol.result, sol.event_mask if events is not None else None),
             lambda2=_lambda2(problem, loop),
         )
 

@@ -195,8 +195,8 @@ def _import_plotting() -> None:
 
 class _FigureProcess:
     """Draws the figures in a second process while the next scenario compiles and
-    runs (drawing is as long as a warm scenario's solve; matplotlib holds the GIL, so
-    a thread would not overlap). Falls back to drawing here if the process fails."""
+    runs, on the other core (in a warm `nejax reproduce` the figures took 7.6 of 17 s
+    before). Falls back to drawing here if the process fails."""
 
     def __init__(self):
         import concurrent.futures

@@ -10,25 +10,19 @@ import numpy as np
 
 from . import _perturbed as perturbed, _validate as check
 from ._agent import Agents
-from ._closed_loop import ClosedLoop, LoopState
-from ._custom_types import Array, ArrayLike, RealScalarLike
-from ._game import (
-    cost_values,
-    equilibrium_or_given,
-    Game,
-    nash_equilibrium,
-    pseudo_gradient,
+from ._closed_loop import (
+    ClosedLoop,
+    initial_actions_ok,
+    LoopState,
+    state_scale,
+    stop_conditions,
 )
+from ._custom_types import Array, ArrayLike, RealScalarLike
+from ._game import equilibrium_or_given, Game, nash_equilibrium
 from ._graph import Graph
 from ._noise import Noise
 from ._progress import announce_compilation, compile_in_background, Stopwatch
-from ._solution import (
-    OUTCOME_DIVERGED,
-    OUTCOME_LEFT_DOMAIN,
-    OUTCOME_SOLVER,
-    OUTCOME_SUCCESSFUL,
-    Solution,
-)
+from ._solution import outcome_code, Solution
 from ._validate import is_traced
 
 
@@ -251,24 +245,16 @@ def _solve(
         )
     if relative:
         ts = t0 + ts * (t1 - t0)
-    event = None
+    bound = None
     if divergence_bound is not None:
-        game = loop.game
-        leaves = jax.tree_util.tree_leaves(y0)
-        scale = 1.0 + jnp.max(jnp.stack([jnp.max(jnp.abs(v), initial=0.0) for v in leaves]))
-        bound = divergence_bound * (scale + jnp.max(jnp.abs(x_star)))
-
-        def left_domain(t, y, args, **kwargs):
-            x = game.to_profile(game.padded_to_flat(y.actions))
-            return ~jnp.all(jnp.isfinite(cost_values(game, x)))
-
-        def diverged(t, y, args, **kwargs):
-            size = jnp.stack(
-                [jnp.max(jnp.abs(v), initial=0.0) for v in jax.tree_util.tree_leaves(y)]
-            )
-            return ~jnp.all(size <= bound)
-
-        event = diffrax.Event((left_domain, diverged))
+        bound = divergence_bound * (state_scale(y0) + jnp.max(jnp.abs(x_star)))
+    conditions = stop_conditions(loop.game, bound)
+    event = None
+    if conditions is not None:
+        left, beyond = conditions
+        event = diffrax.Event(
+            (lambda t, y, args, **kw: left(y), lambda t, y, args, **kw: beyond(y))
+        )
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(loop.vector_field),
         solver,
@@ -283,16 +269,8 @@ def _solve(
         throw=throw,
         event=event,
     )
-    ok = sol.result == diffrax.RESULTS.successful
-    outcome = jnp.where(ok, OUTCOME_SUCCESSFUL, OUTCOME_SOLVER)
-    if event is not None:
-        domain_hit, diverged_hit = sol.event_mask
-        outcome = jnp.where(diverged_hit, OUTCOME_DIVERGED, outcome)
-        outcome = jnp.where(domain_hit, OUTCOME_LEFT_DOMAIN, outcome)
-    x0 = _initial_actions(loop.game, y0)
-    x0_ok = jnp.all(jnp.isfinite(cost_values(loop.game, x0))) & jnp.all(
-        jnp.isfinite(pseudo_gradient(loop.game, x0))
-    )
+    outcome = outcome_code(sol.result, sol.event_mask if event is not None else None)
+    x0_ok = initial_actions_ok(loop.game, y0)
     solution = solution_from_states(
         loop, sol.ts, sol.ys, x_star, sol.result, sol.stats, outcome=outcome
     )

@@ -4,6 +4,7 @@ from typing import Any, Optional
 
 import diffrax
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
 from ._custom_types import Array, Float
@@ -24,6 +25,18 @@ OUTCOME_NAMES = {
     OUTCOME_DIVERGED: "diverged",
 }
 """`Solution.outcome` codes; `OUTCOME_SOLVER` defers to diffrax's `result` name."""
+
+
+def outcome_code(result, event_mask) -> Array:
+    """`Solution.outcome` from diffrax's `result` and the `event_mask` of the stop
+    conditions `(left_domain, diverged)` (None without them)."""
+    ok = result == diffrax.RESULTS.successful
+    outcome = jnp.where(ok, OUTCOME_SUCCESSFUL, OUTCOME_SOLVER)
+    if event_mask is not None:
+        domain_hit, diverged_hit = event_mask
+        outcome = jnp.where(diverged_hit, OUTCOME_DIVERGED, outcome)
+        outcome = jnp.where(domain_hit, OUTCOME_LEFT_DOMAIN, outcome)
+    return outcome.astype(jnp.int32)
 
 
 def status_name(result: Any) -> str:

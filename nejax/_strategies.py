@@ -11,7 +11,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._agent import Agents
-from ._closed_loop import ClosedLoop, LoopState
+from ._closed_loop import (
+    ClosedLoop,
+    diverged,
+    left_domain,
+    LoopState,
+    state_scale,
+    stop_conditions,
+)
 from ._custom_types import Array
 from ._game import cost_values, Game
 from ._graph import algebraic_connectivity, Graph
@@ -25,9 +32,9 @@ from ._linear import (
 from ._progress import announce_compilation
 from ._sharding import shard_over_batch
 from ._solution import (
+    outcome_code,
     OUTCOME_DIVERGED,
     OUTCOME_LEFT_DOMAIN,
-    OUTCOME_SOLVER,
     OUTCOME_SUCCESSFUL,
 )
 
@@ -142,42 +149,6 @@ def _consensus_vector(loop: ClosedLoop, y: LoopState) -> Array:
 # `ne` (B, T), `consensus` (B,), `actions` (B, *profile), `code` (B,), `lambda2` (B,).
 
 
-def _events(problem: Problem, y0_scale):
-    """The same stop conditions as `simulate`: a cost not finite at the actions
-    (left the domain), or a state beyond the divergence bound (diverged)."""
-    if problem.divergence_bound is None:
-        return None, None
-    bound = problem.divergence_bound * (y0_scale + jnp.max(jnp.abs(problem.x_stars)))
-
-    def left_domain(y, game):
-        x = game.to_profile(game.padded_to_flat(y.actions))
-        return ~jnp.all(jnp.isfinite(cost_values(game, x)))
-
-    def diverged(y):
-        size = jnp.stack(
-            [jnp.max(jnp.abs(v), initial=0.0) for v in jax.tree_util.tree_leaves(y)]
-        )
-        return ~jnp.all(size <= bound)
-
-    return left_domain, diverged
-
-
-def _y_scale(y) -> Array:
-    return 1.0 + jnp.max(
-        jnp.stack([jnp.max(jnp.abs(v), initial=0.0) for v in jax.tree_util.tree_leaves(y)])
-    )
-
-
-def _outcome(result, event_mask) -> Array:
-    ok = result == diffrax.RESULTS.successful
-    outcome = jnp.where(ok, OUTCOME_SUCCESSFUL, OUTCOME_SOLVER)
-    if event_mask is not None:
-        domain_hit, diverged_hit = event_mask
-        outcome = jnp.where(diverged_hit, OUTCOME_DIVERGED, outcome)
-        outcome = jnp.where(domain_hit, OUTCOME_LEFT_DOMAIN, outcome)
-    return outcome.astype(jnp.int32)
-
-
 def _step_rule(problem: Problem, norm=None):
     """`(stepsize_controller, dt0)` of the ODE path: the fixed step `problem.dt`, or
     a PID controller on `rtol`, `atol` (with `norm` for a batch carried in the
@@ -199,14 +170,14 @@ def _diffrax_one(problem: Problem, idx, w):
             diffrax.SubSaveAt(t1=True),
         ]
     )
-    left_domain, diverged = _events(problem, _y_scale(y0))
     event = None
-    if left_domain is not None:
+    if problem.divergence_bound is not None:
+        bound = problem.divergence_bound * (
+            state_scale(y0) + jnp.max(jnp.abs(problem.x_stars))
+        )
+        left, beyond = stop_conditions(loop.game, bound)
         event = diffrax.Event(
-            (
-                lambda t, y, a, **kw: left_domain(y, loop.game),
-                lambda t, y, a, **kw: diverged(y),
-            )
+            (lambda t, y, a, **kw: left(y), lambda t, y, a, **kw: beyond(y))
         )
     controller, dt0 = _step_rule(problem)
     sol = diffrax.diffeqsolve(
@@ -229,7 +200,7 @@ def _diffrax_one(problem: Problem, idx, w):
         consensus=jnp.linalg.norm(_consensus_vector(loop, y1)),
         actions=_final_actions(loop, y1),
         code=jnp.asarray(sol.result._value, jnp.int32),
-        outcome=_outcome(sol.result, sol.event_mask if event is not None else None),
+        outcome=outcome_code(sol.result, sol.event_mask if event is not None else None),
         lambda2=_lambda2(problem, loop),
     )
 
@@ -274,23 +245,21 @@ def _batched_state(problem: Problem, batch):
     saveat = diffrax.SaveAt(
         subs=[diffrax.SubSaveAt(ts=problem.ts, fn=save_ne), diffrax.SubSaveAt(t1=True)]
     )
-    scales = jax.vmap(_y_scale)(y0)
-    left_domain, diverged = _events(problem, jnp.zeros((), scales.dtype))
     event = None
-    if left_domain is not None:
+    if problem.divergence_bound is not None:
         # One solve for the chunk: stop at the first bad trajectory; the chunk is
         # then rerun with `vmap` so that only that trajectory is marked.
+        bounds = problem.divergence_bound * (
+            jax.vmap(state_scale)(y0) + jnp.max(jnp.abs(problem.x_stars))
+        )
+
         def any_left(t, ys, a, **kw):
             if games is None:
-                return jnp.any(jax.vmap(lambda y: left_domain(y, base.game))(ys))
-            return jnp.any(jax.vmap(left_domain)(ys, games))
+                return jnp.any(jax.vmap(lambda y: left_domain(base.game, y))(ys))
+            return jnp.any(jax.vmap(lambda y, g: left_domain(g, y))(ys, games))
 
         def any_diverged(t, ys, a, **kw):
-            bound = problem.divergence_bound * (scales + jnp.max(jnp.abs(problem.x_stars)))
-            size = jnp.stack(
-                [jnp.max(jnp.abs(v.reshape(v.shape[0], -1)), axis=1, initial=0.0) for v in jax.tree_util.tree_leaves(ys)]
-            )
-            return ~jnp.all(size <= bound[None, :])
+            return jnp.any(jax.vmap(diverged)(ys, bounds))
 
         event = diffrax.Event((any_left, any_diverged))
     controller, dt0 = _step_rule(problem, norm=_batch_max_rms)
@@ -309,7 +278,7 @@ def _batched_state(problem: Problem, batch):
     )
     ne, y1 = sol.ys
     y1 = jax.tree_util.tree_map(lambda a: a[-1], y1)
-    outcome = _outcome(sol.result, sol.event_mask if event is not None else None)
+    outcome = outcome_code(sol.result, sol.event_mask if event is not None else None)
     return dict(
         ne=ne.T,
         outcome=jnp.broadcast_to(outcome, idx.shape),
@@ -512,14 +481,11 @@ def has_domain(game: Game, x_star, template) -> bool:
     profiles around $x^*$ at three times the initial state's scale. A quadratic cost
     without a marked domain is finite everywhere, and the linear path then skips the
     (costly: every cost at every save time) domain check."""
-    scale = 3.0 * float(jax.device_get(_y_scale_jit(template)))
+    leaves = jax.tree_util.tree_leaves(template)
+    scale = 3.0 * (1.0 + max(float(np.max(np.abs(np.asarray(v)), initial=0.0)) for v in leaves))
     finite = _costs_finite_at_probes(game, x_star, scale, jax.random.PRNGKey(4321))
     return not bool(finite)
 
-
-@eqx.filter_jit
-def _y_scale_jit(template):
-    return _y_scale(template)
 
 def resolve_method(method, loop, template, solver, state_size, max_linear_size, fixed_step=False):
     """The strategy `method` stands for (`"auto"` resolved; a fixed step never

@@ -69,7 +69,7 @@ from ._exact import (
     require_quadratic,
 )
 from ._game import equilibrium_or_given, Game
-from ._graph import Graph, is_connected
+from ._graph import check_graphs, Graph
 from ._losses import (  # noqa: F401 (re-exported: `nejax._tune.LOSSES` etc.)
     integral_squared_error,
     integral_time_absolute_error,
@@ -372,19 +372,9 @@ def _draw_graphs(graphs, key, n_agents: int) -> Optional[Graph]:
             "`graphs` must be None, a `nejax.Graph` (one graph or a `Graph.stack` "
             f"batch) or a callable `key -> Graph`, got {type(graphs).__name__}."
         )
-    if graphs.num_nodes != n_agents:
-        raise ValueError(
-            f"`graphs` have {graphs.num_nodes} nodes but the game has {n_agents} agents."
-        )
     if graphs.adjacency.ndim == 2:
         graphs = _as_batch(graphs)
-    if not isinstance(graphs.adjacency, jax.core.Tracer):
-        for k, a in enumerate(np.asarray(graphs.adjacency)):
-            if not is_connected(Graph(a)):
-                raise ValueError(
-                    f"`graphs`: graph {k} is disconnected; partial information needs "
-                    "connected graphs."
-                )
+    check_graphs(graphs, n_agents)
     return graphs
 
 

@@ -70,7 +70,7 @@ from ._exact import (
     STATUS_REASONS,
 )
 from ._game import equilibrium_or_given, Game
-from ._graph import Graph, is_connected
+from ._graph import check_graphs, Graph
 from ._losses import loss_function
 from ._sets import Ball, Box, sample_w
 from ._simulate import simulate
@@ -848,22 +848,7 @@ def _graph_batch(graphs, n_agents: int) -> Optional[Graph]:
             "`graphs` must be None, a `nejax.Graph` or a `Graph.stack` batch, got "
             f"{type(graphs).__name__}."
         )
-    if graphs.num_nodes != n_agents:
-        raise ValueError(
-            f"`graphs` have {graphs.num_nodes} nodes but the game has {n_agents} agents; "
-            "use graphs with one node per agent."
-        )
-    adjacency = graphs.adjacency
-    if not check.is_traced(adjacency):
-        batch = np.asarray(adjacency).reshape((-1,) + adjacency.shape[-2:])
-        for k, a in enumerate(batch):
-            if not is_connected(Graph(a)):
-                which = "`graphs`" if adjacency.ndim == 2 else f"`graphs`: graph {k}"
-                raise ValueError(
-                    f"{which} is disconnected: partial information needs a connected "
-                    "communication graph; add edges or use full information "
-                    "(`graphs=None`)."
-                )
+    check_graphs(graphs, n_agents)
     return graphs
 
 

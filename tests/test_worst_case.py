@@ -324,3 +324,10 @@ def test_bad_input():
     # simulates: it needs a horizon.
     with pytest.raises(ValueError, match="`t1` is required for the ascent path"):
         nx.worst_case(quartic, agents, W)
+    with pytest.raises(ValueError, match="`graphs` have 3 nodes but the game has 2 agents"):
+        nx.worst_case(game, agents, W, graphs=nx.Graph.ring(3))
+    split = nx.Graph(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="`graphs` is disconnected: partial information"):
+        nx.worst_case(game, agents, W, graphs=split)
+    with pytest.raises(ValueError, match="`graphs`: graph 1 is disconnected"):
+        nx.worst_case(game, agents, W, graphs=nx.Graph.stack([nx.Graph.path(2), split]))
