@@ -344,7 +344,7 @@ class ClosedLoop(eqx.Module):
 
 
 def state_scale(*trees) -> Array:
-    """$1 + \max|y|$ over every array of `trees` (the divergence bound's scale)."""
+    """$1 + \\max|y|$ over every array of `trees` (the divergence bound's scale)."""
     leaves = jax.tree_util.tree_leaves(trees)
     return 1.0 + jnp.max(jnp.stack([jnp.max(jnp.abs(v), initial=0.0) for v in leaves]))
 
