@@ -51,7 +51,7 @@ from ._game import Game, own_gradients
 from ._graph import Graph
 from ._linear import affine_parts, expm, flat_vector_field
 from ._lyapunov import solve_lyapunov
-from ._sets import Ball, Box
+from ._sets import Ball, Box, live_entries
 
 
 EXACT_LOSSES = ("ise", "itse")
@@ -161,7 +161,7 @@ def _expectation(quad: QuadraticLoss, W) -> Array:
     shape = quad.m.shape
     mean = jnp.where(quad.live, W.mean(shape), 0.0)
     live2 = quad.live[:, :, None, None] & quad.live[None, None, :, :]
-    second = jnp.where(live2, W.second_moment(shape), 0.0)
+    second = jnp.where(live2, W.second_moment(shape, quad.live), 0.0)
     value = jnp.sum(quad.M * second) + 2.0 * jnp.sum(quad.m * mean) + quad.c
     # w0 = 0 almost surely (on the live entries) iff E ||w0||^2 = 0 there.
     excited = jnp.einsum("iaia->", second) > 0.0
@@ -506,8 +506,7 @@ def quadratic_loss(
     m = jnp.where(ok, E.T @ (X @ e0), 0.0).reshape(shape)
     c = jnp.where(status == NOT_HURWITZ, jnp.inf, e0 @ X @ e0)
     c = jnp.where(status == NOT_FINITE, jnp.inf, c)
-    qs = np.asarray(loop.agents.exosystem_sizes)
-    live = jnp.asarray(np.arange(shape[1])[None, :] < qs[:, None])
+    live = jnp.asarray(live_entries(loop.agents.exosystem_sizes, shape[1]))
     return QuadraticLoss(
         M=0.5 * (M + jnp.einsum("iajb->jbia", M)),
         m=m,

@@ -352,7 +352,8 @@ def as_profile(game: Game, name: str, value: ArrayLike, *, finite: bool = False)
 
 
 def own_gradients(game: Game, stacked: Stacked) -> PaddedActions:
-    """Row `i`: $\\nabla_i J_i$ evaluated at the profile `stacked[i]`.
+    """Row `i`: $\\nabla_i J_i$ evaluated at the profile `stacked[i]`, by automatic
+    differentiation of the costs.
 
     **Arguments:**
 
@@ -361,7 +362,15 @@ def own_gradients(game: Game, stacked: Stacked) -> PaddedActions:
       its own partial gradient (its estimates, in partial information).
 
     **Returns:** the partial gradients, shape `(N, max action size)`, zero-padded.
+
+    When every action is scalar, each partial derivative is one forward-mode
+    directional derivative (`jax.jvp`); otherwise it is `jax.grad`. The two agree to
+    rounding; see `_scalar_own_derivatives` for why both exist.
     """
+    if game.max_action_size == 1:
+        scalar = _scalar_own_derivatives(game, stacked)
+        if scalar is not None:
+            return scalar
     if game.vectorised:
         profiles = stacked.reshape((game.num_agents,) + game.profile_shape)
 
@@ -380,6 +389,39 @@ def own_gradients(game: Game, stacked: Stacked) -> PaddedActions:
         )(x[o : o + s])
         rows.append(jnp.pad(g, (0, m - s)))
     return jnp.stack(rows)
+
+
+def _scalar_own_derivatives(game: Game, stacked: Stacked) -> Optional[PaddedActions]:
+    """$\\partial J_i / \\partial x_i$ at `stacked[i]` for scalar actions, as the
+    directional derivative along agent `i`'s unit vector, shape `(N, 1)`; `None` when
+    a cost has no forward-mode rule (a `jax.custom_vjp`), for `jax.grad` to take over.
+
+    Forward mode needs no scatter into the profile, which reverse mode makes for the
+    agent's own entry under `vmap`: on the OSNR game this halves the cost of the
+    closed loop's vector field (`benchmarks/wp_profile.py`)."""
+    n_agents = game.num_agents
+    units = jnp.asarray(np.eye(n_agents), stacked.dtype)
+    try:
+        if game.vectorised:
+            profiles = stacked.reshape((n_agents,) + game.profile_shape)
+
+            def one(i, x, unit):
+                tangent = unit.reshape(game.profile_shape)
+                return jax.jvp(lambda x: game.cost(i, x), (x,), (tangent,))[1]
+
+            values = jax.vmap(one)(jnp.arange(n_agents), profiles, units)
+        else:
+            values = jnp.stack(
+                [
+                    jax.jvp(lambda x, i=i: game.cost(i, x), (stacked[i],), (units[i],))[1]
+                    for i in range(n_agents)
+                ]
+            )
+    except TypeError as error:
+        if "custom_vjp" not in str(error):
+            raise
+        return None
+    return values.reshape(n_agents, 1)
 
 
 def pseudo_gradient(game: Game, x: Profile) -> Profile:

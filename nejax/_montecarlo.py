@@ -23,7 +23,7 @@ from ._montecarlo_result import MonteCarloResult
 from ._noise import Noise
 from ._noise_statistics import from_chunks
 from ._progress import progress_bar, Stopwatch
-from ._sets import Ball, Box, RandomGraphs, sample_w
+from ._sets import Ball, Box, live_entries, RandomGraphs, sample_w
 from ._sharding import gather_chunks, num_local_devices, owned_chunks, process_layout
 from ._strategies import (
     fixed_graph_linear_maps,
@@ -216,8 +216,10 @@ def montecarlo(
         burn_in, t1, method,
     )
     w_shape = (game.num_agents, loop.agents.exosystem_size)
+    w_live = live_entries(loop.agents.exosystem_sizes, w_shape[1])
     if pert is not None and pert.mismatch:
         w_shape = (game.num_agents, pert.plant.state_size)
+        w_live = live_entries(pert.plant.sizes, w_shape[1])
     if pert is not None and pert.plant.function is not None:
         explicit, n = _no_disturbance_states(W, n, w_shape)
     else:
@@ -244,7 +246,7 @@ def montecarlo(
             bar.set_description(f"montecarlo ({problem.method})")
             if explicit is None:
                 w_key = jnp.asarray(jax.random.fold_in(key_data, 0))
-                w_all = np.asarray(sample_w(W, w_key, n, w_shape))
+                w_all = np.asarray(sample_w(W, w_key, n, w_shape, w_live))
             else:
                 w_all = explicit
             step = _step_summary(problem)

@@ -5,8 +5,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from typing import Optional
+
 from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._validate import finite_array, is_traced, real
+
+
+def live_entries(sizes, q: int) -> np.ndarray:
+    """`(N, q)` boolean: entry `(i, j)` exists when `j < sizes[i]` (the exosystem-state
+    entries that are not padding)."""
+    return np.arange(q)[None, :] < np.asarray(sizes, dtype=int).reshape(-1, 1)
 
 
 class Box(eqx.Module):
@@ -44,8 +52,13 @@ class Box(eqx.Module):
         self.low = jnp.asarray(lo, dtype)
         self.high = jnp.asarray(hi, dtype)
 
-    def sample(self, key: Array, num: int, shape: tuple[int, ...]) -> Array:
-        """`num` uniform samples of shape `shape`."""
+    def sample(
+        self, key: Array, num: int, shape: tuple[int, ...], live: Optional[Array] = None
+    ) -> Array:
+        """`num` uniform samples of shape `shape`. The entries are independent, so
+        `live` (the mask of entries that exist, see `Ball.sample`) changes nothing
+        and is accepted for a common interface."""
+        del live
         low = jnp.broadcast_to(self.low, shape)
         high = jnp.broadcast_to(self.high, shape)
         u = jax.random.uniform(key, (num,) + shape, low.dtype)
@@ -55,10 +68,14 @@ class Box(eqx.Module):
         """$\\mathbb{E}[w] = (\\mathrm{low} + \\mathrm{high}) / 2$, of shape `shape`."""
         return jnp.broadcast_to((self.low + self.high) / 2, shape)
 
-    def second_moment(self, shape: tuple[int, ...]) -> Array:
+    def second_moment(
+        self, shape: tuple[int, ...], live: Optional[Array] = None
+    ) -> Array:
         """$\\mathbb{E}[w w^\\top]$ under the uniform distribution, of shape
         `shape + shape`: $\\mathbb{E}[w]\\mathbb{E}[w]^\\top$ plus the diagonal
-        variances $(\\mathrm{high} - \\mathrm{low})^2 / 12$ (independent entries)."""
+        variances $(\\mathrm{high} - \\mathrm{low})^2 / 12$ (independent entries, so
+        `live` changes nothing on the live ones)."""
+        del live
         mean = self.mean(shape).reshape(-1)
         var = jnp.broadcast_to((self.high - self.low) ** 2 / 12.0, shape).reshape(-1)
         return (jnp.outer(mean, mean) + jnp.diag(var)).reshape(shape + shape)
@@ -87,14 +104,26 @@ class Ball(eqx.Module):
         self.center = jnp.asarray(center, dtype)
         self.radius = jnp.asarray(radius, dtype)
 
-    def sample(self, key: Array, num: int, shape: tuple[int, ...]) -> Array:
-        """`num` uniform samples of shape `shape`."""
+    def sample(
+        self, key: Array, num: int, shape: tuple[int, ...], live: Optional[Array] = None
+    ) -> Array:
+        """`num` uniform samples of shape `shape`.
+
+        `live`, a boolean mask of shape `shape`, names the entries that exist (agents
+        with smaller exosystems pad theirs): the draw is then uniform on the ball in
+        those $d$ = `sum(live)` coordinates, and the padded entries are the centre's.
+        Without it every entry is live.
+        """
         center = jnp.broadcast_to(self.center, shape)
+        mask = jnp.ones(shape, bool) if live is None else jnp.asarray(live, bool)
         k_dir, k_rad = jax.random.split(key)
         axes = tuple(range(1, len(shape) + 1))
-        direction = jax.random.normal(k_dir, (num,) + shape, center.dtype)
-        direction = direction / jnp.sqrt(jnp.sum(direction**2, axis=axes, keepdims=True))
-        size = int(np.prod(shape))
+        direction = jnp.where(
+            mask, jax.random.normal(k_dir, (num,) + shape, center.dtype), 0.0
+        )
+        norm = jnp.sqrt(jnp.sum(direction**2, axis=axes, keepdims=True))
+        direction = direction / jnp.where(norm > 0, norm, 1.0)
+        size = jnp.maximum(jnp.sum(mask), 1).astype(center.dtype)
         rho = self.radius * jax.random.uniform(k_rad, (num,), center.dtype) ** (1.0 / size)
         return center[None] + rho.reshape((num,) + (1,) * len(shape)) * direction
 
@@ -102,16 +131,22 @@ class Ball(eqx.Module):
         """$\\mathbb{E}[w] = \\mathrm{center}$, of shape `shape`."""
         return jnp.broadcast_to(self.center, shape)
 
-    def second_moment(self, shape: tuple[int, ...]) -> Array:
-        """$\\mathbb{E}[w w^\\top]$ under the uniform distribution on the ball in
-        $\\mathbb{R}^d$, $d$ = `prod(shape)` (all entries, as `sample` draws), of shape
-        `shape + shape`: $c c^\\top + \\frac{r^2}{d + 2} I$."""
+    def second_moment(
+        self, shape: tuple[int, ...], live: Optional[Array] = None
+    ) -> Array:
+        """$\\mathbb{E}[w w^\\top]$ under the uniform distribution on the ball in the
+        $d$ live coordinates (as `sample` draws; all `prod(shape)` entries without
+        `live`), of shape `shape + shape`: $c c^\\top + \\frac{r^2}{d + 2} I$ on the
+        live entries (the padded ones are the centre's, with no variance)."""
         center = self.mean(shape).reshape(-1)
-        d = center.shape[0]
-        eye = jnp.eye(d, dtype=center.dtype)
-        return (jnp.outer(center, center) + self.radius**2 / (d + 2) * eye).reshape(
-            shape + shape
-        )
+        if live is None:
+            mask = jnp.ones(center.shape, center.dtype)
+        else:
+            mask = jnp.asarray(live, bool).reshape(-1).astype(center.dtype)
+        d = jnp.maximum(jnp.sum(mask), 1.0)
+        return (
+            jnp.outer(center, center) + self.radius**2 / (d + 2) * jnp.diag(mask)
+        ).reshape(shape + shape)
 
 
 class RandomGraphs(eqx.Module):
@@ -129,6 +164,7 @@ class RandomGraphs(eqx.Module):
 
 
 @eqx.filter_jit
-def sample_w(W, key, num: int, shape: tuple[int, ...]) -> Array:
-    """`num` samples of `W` (a `Box` or a `Ball`) of shape `shape`, in one compiled call."""
-    return W.sample(key, num, shape)
+def sample_w(W, key, num: int, shape: tuple[int, ...], live=None) -> Array:
+    """`num` samples of `W` (a `Box` or a `Ball`) of shape `shape`, uniform over the
+    `live` entries (all when `None`), in one compiled call."""
+    return W.sample(key, num, shape, live)

@@ -79,7 +79,7 @@ from ._losses import (  # noqa: F401 (re-exported: `nejax._tune.LOSSES` etc.)
     terminal_error,
 )
 from ._progress import announce_compilation, progress_bar, Stopwatch
-from ._sets import Ball, Box, sample_w
+from ._sets import Ball, Box, live_entries, sample_w
 from ._simulate import simulate
 from ._solution import Solution
 from ._worst_case import (
@@ -320,14 +320,14 @@ def _agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
 # Batches of w(0) and graphs.
 
 
-def _draw(source, key, size: Optional[int], name: str, shape: tuple) -> Array:
+def _draw(source, key, size: Optional[int], name: str, shape: tuple, live=None) -> Array:
     """A `(B, N, q)` batch from an array, a `.sample(key, n[, shape])` object (e.g.
-    `nejax.Box`) or a callable `key -> array`."""
+    `nejax.Box`, drawn over the `live` entries) or a callable `key -> array`."""
     if isinstance(source, (Box, Ball)):
         if size is None:
             raise ValueError(f"`{name}` is a sampler: pass `batch_size`.")
         # One compiled call (an eager `W.sample` compiles op by op, 1-3 s).
-        out = sample_w(source, key, size, shape)
+        out = sample_w(source, key, size, shape, live)
     elif callable(getattr(source, "sample", None)):
         if size is None:
             raise ValueError(f"`{name}` is a sampler: pass `batch_size`.")
@@ -382,13 +382,14 @@ class _Batches:
     """The training draws of step `s`: `(w0s, graphs)`, fixed or redrawn with
     `fold_in(key, s)` (w(0)) and `fold_in(fold_in(key, s), 1)` (graphs)."""
 
-    def __init__(self, W, graphs, key, batch_size, resample, shape, n_a, need_w):
+    def __init__(self, W, graphs, key, batch_size, resample, shape, live, n_a, need_w):
         self.W, self.graphs, self.key = W, graphs, key
         self.batch_size, self.shape, self.n_a, self.need_w = batch_size, shape, n_a, need_w
+        self.live = live
         self.fresh_w = need_w and resample and _is_sampler(W)
         self.fresh_g = resample and callable(graphs) and not isinstance(graphs, Graph)
         self.fixed_w = (
-            _draw(W, key, batch_size, "W", shape)
+            _draw(W, key, batch_size, "W", shape, live)
             if need_w and not self.fresh_w
             else None
         )
@@ -398,7 +399,7 @@ class _Batches:
     def _draw(self, s: int):
         k = jax.random.fold_in(self.key, s)
         w0s = (
-            _draw(self.W, k, self.batch_size, "W", self.shape)
+            _draw(self.W, k, self.batch_size, "W", self.shape, self.live)
             if self.fresh_w
             else self.fixed_w
         )
@@ -846,10 +847,7 @@ class _Problem:
         )
         self.initial_agents = agents_from_gains(self.params0, self.agents)
         self.shape = (n_a, self.agents.exosystem_size)
-        self.live = (
-            np.arange(self.shape[1])[None, :]
-            < np.asarray(self.agents.exosystem_sizes)[:, None]
-        )
+        self.live = live_entries(self.agents.exosystem_sizes, self.shape[1])
         options = dict(settings["options"])
         options["x_star"] = equilibrium_or_given(
             game, options["x_star"], jnp.result_type(float)
@@ -864,6 +862,7 @@ class _Problem:
             settings["validation_size"],
             "W" if validation is None else "validation",
             self.shape,
+            self.live,
         )
         self.g_val = _draw_graphs(graphs, jax.random.fold_in(self.key_val, 1), n_a)
         self.batches = _Batches(
@@ -873,6 +872,7 @@ class _Problem:
             settings["batch_size"],
             settings["resample"],
             self.shape,
+            self.live,
             n_a,
             need_w=settings["objective"] == "mean",
         )
@@ -962,7 +962,7 @@ class _SimulatedWorst:
         self.to_w = jax.vmap(to_w)
         # The centre and random boundary points (vertices of a Box), where the maximum
         # of a convex loss lies.
-        draws = sample_w(p.W, p.key_train, self.num_starts - 1, p.shape)
+        draws = sample_w(p.W, p.key_train, self.num_starts - 1, p.shape, p.live)
         u = jax.vmap(to_u)(draws)
         if isinstance(p.W, Ball):
             norms = jnp.sqrt(jnp.sum(u**2, axis=(1, 2), keepdims=True))

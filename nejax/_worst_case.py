@@ -556,7 +556,7 @@ def _ascent(
 ):
     shape = live.shape
     to_w, project, to_u = _unit_map(W, live)
-    draws = sample_w(W, key, num_starts - 1, shape)
+    draws = sample_w(W, key, num_starts - 1, shape, live)
     starts = jnp.concatenate([to_w(jnp.zeros(shape))[None], draws])
     u0 = jax.vmap(lambda w: project(to_u(w)))(starts)
     starts = jax.vmap(to_w)(u0)

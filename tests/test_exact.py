@@ -462,25 +462,59 @@ def test_expectation_over_box_and_ball_matches_the_sample_mean():
     game, agents, graph, initial, _, _ = random_loop("partial", 1)
     initial.pop("w0")
     ql = nx.exact_loss(game, agents, graph, xi0="zero_estimate", **initial)
-    shape = ql.m.shape
-    num, d = 20_000, int(np.prod(shape))
+    shape, live = ql.m.shape, np.asarray(ql.live)
+    num, d = 20_000, int(live.sum())
     rng = np.random.default_rng(4)
-    # Uniform samples drawn with numpy, independently of `W.sample`.
+    # Uniform samples drawn with numpy, independently of `W.sample`; the ball's on
+    # the live entries (the padded ones at the centre).
     low, high = -0.5, np.broadcast_to(np.linspace(0.2, 1.5, shape[1]), shape)
     box = rng.uniform(low, high, size=(num,) + shape)
     direction = rng.normal(size=(num, d))
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     radius = 1.7 * rng.uniform(size=(num, 1)) ** (1.0 / d)
-    ball = (0.3 + radius * direction).reshape((num,) + shape)
+    ball = np.full((num,) + shape, 0.3)
+    ball[:, live] = 0.3 + radius * direction
     for W, samples in ((nx.Box(low, high), box), (nx.Ball(0.3, 1.7), ball)):
         values = np.asarray(jax.vmap(ql)(jnp.asarray(samples)))
         error = values.std() / np.sqrt(num)
         assert abs(float(ql.expectation(W)) - values.mean()) <= 4.0 * error
-        # The closed-form moments themselves.
-        flat = samples.reshape(num, -1)
-        np.testing.assert_allclose(W.mean(shape).reshape(-1), flat.mean(0), atol=0.02)
-        second = np.asarray(W.second_moment(shape)).reshape(d, d)
+        # The closed-form moments themselves, on the live entries.
+        flat = samples[:, live]
+        np.testing.assert_allclose(
+            np.asarray(W.mean(shape))[live], flat.mean(0), atol=0.02
+        )
+        second = np.asarray(W.second_moment(shape, live))[live][:, live]
         np.testing.assert_allclose(second, flat.T @ flat / num, atol=0.03)
+
+
+def test_a_ball_over_mixed_exosystem_sizes_is_uniform_on_the_live_entries():
+    # Exosystems of sizes 5, 4, 3 and 0 padded to 5: 12 live entries of 20.
+    game, agents, graph, initial, _, _ = random_loop("partial", 0)
+    initial.pop("w0")
+    ql = nx.exact_loss(game, agents, graph, xi0="zero_estimate", **initial)
+    live = np.asarray(ql.live)
+    shape, d = live.shape, int(live.sum())
+    assert d < live.size
+    W, num = nx.Ball(0.3, 1.7), 20_000
+    rng = np.random.default_rng(5)
+    direction = rng.normal(size=(num, d))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    samples = np.full((num,) + shape, 0.3)
+    samples[:, live] = 0.3 + 1.7 * rng.uniform(size=(num, 1)) ** (1.0 / d) * direction
+    values = np.asarray(jax.vmap(ql)(jnp.asarray(samples)))
+    error = values.std() / np.sqrt(num)
+    assert abs(float(ql.expectation(W)) - values.mean()) <= 4.0 * error
+    # The draws `montecarlo` makes: padded entries at the centre, and the radius of
+    # the live part distributed as in d (not 20) dimensions: (rho / r)^d ~ U(0, 1).
+    res = nx.montecarlo(
+        game, agents, W, graphs=graph, n=4000, t1=1.0, num_saves=2, method="linear",
+        key=jax.random.PRNGKey(2), progress=False, **initial,
+    )
+    w = np.asarray(res.w0)
+    assert np.all(w[:, ~live] == 0.3)
+    u = (np.linalg.norm(w[:, live] - 0.3, axis=1) / 1.7) ** d
+    assert abs(u.mean() - 0.5) <= 4.0 * np.sqrt(1.0 / 12.0 / len(u))
+    assert abs(np.mean(u**2) - 1.0 / 3.0) <= 4.0 * np.sqrt(4.0 / 45.0 / len(u))
 
 
 def test_padded_entries_do_not_matter_and_zero_estimate_is_xi0():

@@ -204,3 +204,59 @@ def test_game_parameters_are_data_sweep_vmap_and_grad():
 def test_x0_as_a_per_agent_list():
     x = MIXED.nash_equilibrium([np.zeros(1), np.zeros(2), np.zeros(1)])
     np.testing.assert_allclose(x, MIXED.nash_equilibrium(), atol=1e-12)
+
+
+def _reverse_own_gradients(game, stacked):
+    """Row `i`: `jax.grad` of agent `i`'s cost in its own block at `stacked[i]`."""
+    rows = []
+    for i, (o, s) in enumerate(zip(game.offsets, game.action_sizes)):
+        flat = stacked[i]
+
+        def own(xi, flat=flat, i=i, o=o):
+            x = game.to_profile(flat.at[o : o + s].set(xi))
+            return game.cost(i, x)
+
+        g = jax.grad(own)(flat[o : o + s])
+        rows.append(jnp.pad(g, (0, game.max_action_size - s)))
+    return jnp.stack(rows)
+
+
+def test_scalar_actions_use_forward_mode_and_agree_with_grad():
+    from nejax import _game
+
+    rng = np.random.default_rng(7)
+    osnr = nx.scenarios.get("osnr_partial").game
+    x = np.asarray(nx.scenarios.get("osnr_partial").x_star).reshape(-1)
+    stacked = jnp.asarray(x[None] * (1.0 + 0.01 * rng.normal(size=(10, 10))))
+
+    def c0(x):
+        return jnp.cosh(x[0]) + x[0] * x[1] ** 2
+
+    def c1(x):
+        return jnp.log1p(x[1] ** 2) + 0.5 * x[1] ** 2 - x[0] * x[1]
+
+    sequence = nx.Game([c0, c1], action_sizes=[1, 1])
+    for game, at in ((osnr, stacked), (sequence, jnp.asarray(rng.normal(size=(2, 2))))):
+        forward = _game._scalar_own_derivatives(game, at)
+        assert forward is not None
+        np.testing.assert_allclose(
+            nx.own_gradients(game, at), _reverse_own_gradients(game, at), rtol=1e-12
+        )
+        np.testing.assert_array_equal(nx.own_gradients(game, at), forward)
+
+
+def test_a_custom_vjp_cost_falls_back_to_grad():
+    from nejax import _game
+
+    @jax.custom_vjp
+    def square(x):
+        return x**2
+
+    square.defvjp(lambda x: (x**2, x), lambda x, ct: (2.0 * x * ct,))
+    game = nx.Game(
+        [lambda x: square(x[0]) + x[0] * x[1], lambda x: square(x[1]) - x[0] * x[1]],
+        action_sizes=[1, 1],
+    )
+    at = jnp.array([[1.0, 2.0], [3.0, 4.0]])
+    assert _game._scalar_own_derivatives(game, at) is None
+    np.testing.assert_allclose(nx.own_gradients(game, at), [[4.0], [5.0]])
