@@ -17,7 +17,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 import nejax as nx  # noqa: E402
-import nejax._tune as _tune  # noqa: E402
+import nejax._tune_compiled as _tune  # noqa: E402
+from nejax._tune_data import _draw_graphs  # noqa: E402
 
 
 def main() -> None:
@@ -25,7 +26,7 @@ def main() -> None:
     agents = sc.agents["internal_model"].broadcast(5)
     params = nx.gain_parameters(agents)
     w0s = nx.Box(sc.w0 * 0.5, sc.w0 * 1.5).sample(jax.random.PRNGKey(0), 8, sc.w0.shape)
-    graphs = _tune._draw_graphs(sc.graph, None, 5)
+    graphs = _draw_graphs(sc.graph, None, 5)
     grads = {}
     for adjoint in (diffrax.RecursiveCheckpointAdjoint(), diffrax.BacksolveAdjoint()):
         options = _tune._options(
@@ -35,7 +36,7 @@ def main() -> None:
         def value_and_grad(params, w0s, options=options):
             return _tune._loss_and_grad_traced(
                 params, agents, sc.game, w0s, jnp.ones(8), graphs,
-                _tune.integral_squared_error, options,
+                nx.integral_squared_error, options,
             )
 
         fn = jax.jit(value_and_grad)

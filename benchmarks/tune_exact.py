@@ -52,10 +52,11 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 import nejax as nx  # noqa: E402
-from nejax import _tune  # noqa: E402
+from nejax import _tune_compiled as _tune  # noqa: E402
 from nejax._exact import _horizon, initial_conditions  # noqa: E402
 from nejax._sets import sample_w  # noqa: E402
 from nejax._tune_cli import tuning_problem  # noqa: E402
+from nejax._tune_data import _draw_graphs  # noqa: E402
 
 
 SENSORS = (
@@ -159,7 +160,7 @@ def step_function(p: dict, method: str):
     params = nx.gain_parameters(agents)
     shape = (game.num_agents, agents.exosystem_size)
     w0s = sample_w(p["W"], jax.random.PRNGKey(7), BATCH, shape)
-    graphs = _tune._draw_graphs(p["graphs"], None, game.num_agents)
+    graphs = _draw_graphs(p["graphs"], None, game.num_agents)
     if method == "exact":
         initial = initial_conditions(
             game, agents, graphs is not None, p["x0"], None, p["xi0"], p["estimates0"]

@@ -20,6 +20,7 @@ _EXPORTS = {
     "_checkpoint": ("CheckpointError",),
     "_closed_loop": ("ClosedLoop", "LoopState"),
     "_exact": ("exact_loss", "QuadraticLoss"),
+    "_gains": ("agents_from_gains", "gain_parameters", "GainParameters", "observer_poles"),
     "_game": (
         "cost_values",
         "extended_pseudo_gradient",
@@ -57,15 +58,8 @@ _EXPORTS = {
     "_sets": ("Ball", "Box", "RandomGraphs"),
     "_simulate": ("simulate",),
     "_solution": ("Solution", "status_name"),
-    "_tune": (
-        "agents_from_gains",
-        "gain_parameters",
-        "GainParameters",
-        "observer_poles",
-        "tune",
-        "TuneResult",
-        "tuning_loss_and_grad",
-    ),
+    "_tune": ("tune", "TuneResult"),
+    "_tune_compiled": ("tuning_loss_and_grad",),
     "_worst_case": ("worst_case", "WorstCase"),
 }
 _SUBPACKAGES = ("disturbance", "scenarios")

@@ -1,11 +1,11 @@
 """Sets of initial exosystem states $w(0)$ and families of graphs for Monte-Carlo runs."""
 
+from typing import Optional
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from typing import Optional
 
 from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._validate import finite_array, is_traced, real

@@ -212,7 +212,7 @@ def _reverse_own_gradients(game, stacked):
     for i, (o, s) in enumerate(zip(game.offsets, game.action_sizes)):
         flat = stacked[i]
 
-        def own(xi, flat=flat, i=i, o=o):
+        def own(xi, flat=flat, i=i, o=o, s=s):
             x = game.to_profile(flat.at[o : o + s].set(xi))
             return game.cost(i, x)
 

@@ -13,6 +13,7 @@ import pytest
 from scipy.linalg import expm
 
 import nejax as nx
+from nejax import _tune
 
 
 # A two-agent scalar quadratic game: J_i = x_i^2 / 2 + x_i (x_j / 4 - a_i).
@@ -157,12 +158,12 @@ def test_losses_match_closed_form():
     assert np.isclose(nx.terminal_error(sol), e0**2 * np.exp(-2 * T), rtol=1e-12)
     itse = e0**2 * (0.25 - np.exp(-2 * T) * (T / 2 + 0.25))
     assert np.isclose(nx.integral_time_squared_error(sol), itse, rtol=1e-6)
-    assert set(nx._tune.LOSSES) == {"ise", "itse", "itae", "terminal"}
+    assert set(_tune.LOSSES) == {"ise", "itse", "itae", "terminal"}
 
 
 def test_the_loss_is_exact_where_an_exact_form_exists():
     game, agents = two_agent_game(), order_1_agents(-0.3)
-    kind = nx._tune._loss_kind
+    kind = _tune._loss_kind
     assert kind(game, agents, "ise", "mean", "auto") == "exact"
     assert kind(game, agents, "itse", "worst", "auto") == "exact"
     # ITAE and the terminal error have no quadratic form: simulated.
