@@ -7,7 +7,8 @@ Per problem, on one pinned core, at the default chunk of the batched path (64):
 
 - the vector field inside one compiled loop (`lax.fori_loop` of 2000 evaluations, so
   no Python dispatch is timed), and as separate jitted calls (what the first profile,
-  `wp_profile.py`, timed: each call pays about 20 us of dispatch);
+  `wp_profile.py`, timed: each call pays about 20 us of dispatch); and six evaluations
+  unrolled in one loop body, each on the last one's output, against six times one;
 - a bare batched diffrax Tsit5 solve to t1 (the batch-max RMS norm of `batched`,
   `SaveAt(t1=True)`, no events) with nejax's vector field, and with a free one
   (`dy = -y` on the same state): time per step and per trajectory-step. The second
@@ -107,17 +108,28 @@ def measure(name, batch, tol, log):
     field = jax.vmap(lambda y: loop.vector_field(0.0, y))
     out = dict(problem=name, batch=batch, tol=tol)
 
-    @jax.jit
-    def repeated(y):
-        def body(k, y):
-            dy = field(y)
-            return jax.tree_util.tree_map(lambda a, b: a + 1e-300 * b, y, dy)
+    def in_loop_seconds(evaluate, reps):
+        @jax.jit
+        def run(y):
+            def body(k, y):
+                return jax.tree_util.tree_map(lambda a, b: a + 1e-300 * b, y, evaluate(y))
 
-        return jax.lax.fori_loop(0, LOOP_EVALUATIONS, body, y)
+            return jax.lax.fori_loop(0, reps, body, y)
 
-    jax.block_until_ready(repeated(states))
-    sec = median_time(lambda: jax.block_until_ready(repeated(states)))
-    out["field_in_loop_ns"] = sec / LOOP_EVALUATIONS / batch * 1e9
+        jax.block_until_ready(run(states))
+        return median_time(lambda: jax.block_until_ready(run(states))) / reps
+
+    def six(y):
+        total, yi = jax.tree_util.tree_map(jnp.zeros_like, y), y
+        for _ in range(6):
+            f = field(yi)
+            yi = jax.tree_util.tree_map(lambda a, b: a + 1e-3 * b, y, f)
+            total = jax.tree_util.tree_map(jnp.add, total, f)
+        return total
+
+    one = in_loop_seconds(field, LOOP_EVALUATIONS)
+    out["field_in_loop_ns"] = one / batch * 1e9
+    out["six_unrolled_over_six_single"] = in_loop_seconds(six, LOOP_EVALUATIONS // 6) / (6 * one)
     once = jax.jit(field)
     jax.block_until_ready(once(states))
     sec = median_time(lambda: jax.block_until_ready(once(states)), repeats=7, inner=50)
@@ -176,7 +188,9 @@ def measure(name, batch, tol, log):
     n, f = out["numba_tsit5"], out["diffrax_free_field"]
     log(
         f"{name}: field {out['field_in_loop_ns']:.0f} ns/traj-eval in a loop "
-        f"({out['field_per_call_ns']:.0f} per call) vs numba rhs {out['numba_rhs_ns']:.0f}; "
+        f"({out['field_per_call_ns']:.0f} per call; six unrolled cost "
+        f"{out['six_unrolled_over_six_single']:.2f}x six single) vs numba rhs "
+        f"{out['numba_rhs_ns']:.0f}; "
         f"diffrax step {out['diffrax_nejax_field']['ns_per_trajectory_step']:.0f} ns/traj-step "
         f"with the field, {f['ns_per_trajectory_step']:.0f} with a free one (unrolled: "
         f"{out['unrolled_nejax_field']['ns_per_trajectory_step']:.0f} / "
