@@ -18,7 +18,7 @@ from ._checkpoint import Checkpoint, Fingerprint, prepare_folder, versions
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._game import cost_values, equilibrium_or_given, Game, nash_equilibrium
-from ._graph import Graph, is_connected
+from ._graph import check_graphs, Graph
 from ._montecarlo_result import MonteCarloResult
 from ._noise import Noise
 from ._noise_statistics import from_chunks
@@ -644,23 +644,12 @@ def _graph_family(graphs, game: Game, key_data):
             "`graphs` must be None, a `nejax.Graph`, a stacked `Graph` "
             f"(`Graph.stack`) or `nejax.RandomGraphs`, got {type(graphs).__name__}."
         )
-    if graphs.num_nodes != game.num_agents:
-        raise ValueError(
-            f"`graphs` has {graphs.num_nodes} nodes but the game has "
-            f"{game.num_agents} agents; use graphs with one node per agent."
-        )
+    if graphs.adjacency.ndim not in (2, 3):
+        raise ValueError("`graphs` must be one graph or a stacked batch (`Graph.stack`).")
+    check_graphs(graphs, game.num_agents)
     if graphs.adjacency.ndim == 2:
         return "fixed", graphs, None
-    if graphs.adjacency.ndim != 3:
-        raise ValueError("`graphs` must be one graph or a stacked batch (`Graph.stack`).")
-    adjacency = np.asarray(graphs.adjacency)
-    for g in range(adjacency.shape[0]):
-        if not is_connected(Graph(adjacency[g])):
-            raise ValueError(
-                f"`graphs[{g}]` is disconnected; partial information needs connected "
-                "graphs."
-            )
-    return "stacked", Graph(adjacency[0]), None
+    return "stacked", Graph(np.asarray(graphs.adjacency)[0]), None
 
 
 def _chunk(problem: Problem, w_all, lo, hi, chunk_size, maps) -> dict[str, np.ndarray]:
