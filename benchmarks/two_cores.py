@@ -24,17 +24,8 @@ if __name__ == "__main__":
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
 
-
-def median_time(fn, repeats=3):
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+from _timing import median_time  # noqa: E402
 
 
 def measure(name, n, tol):
@@ -56,7 +47,7 @@ def measure(name, n, tol):
             )
 
         run()
-        out[f"nejax_devices_{devices}"] = n / median_time(run)
+        out[f"nejax_devices_{devices}"] = n / median_time(run, repeats=3)
     Y = problem.initial_states(w)
     for parallel in (False, True):
 
@@ -67,7 +58,7 @@ def measure(name, n, tol):
             )
 
         run()
-        out["numba_" + ("prange" if parallel else "serial")] = n / median_time(run)
+        out["numba_" + ("prange" if parallel else "serial")] = n / median_time(run, repeats=3)
     print(
         f"{name}: nejax {out['nejax_devices_1']:.0f} traj/s on one device, "
         f"{out['nejax_devices_2']:.0f} on two; numba Tsit5 {out['numba_serial']:.0f} "

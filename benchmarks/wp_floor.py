@@ -35,10 +35,8 @@ if __name__ == "__main__":
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
 
-import numpy as np  # noqa: E402
+from _timing import median_time, numba_rhs_ns  # noqa: E402
 
 
 LOOP_EVALUATIONS = 2000
@@ -80,14 +78,6 @@ def unrolled_tsit5():
     return UnrolledTsit5()
 
 
-def median_time(fn, repeats=5, inner=1):
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        times.append((time.perf_counter() - t) / inner)
-    return statistics.median(times)
 
 
 def measure(name, batch, tol, log):
@@ -96,7 +86,6 @@ def measure(name, batch, tol, log):
     import equinox as eqx
     import jax
     import jax.numpy as jnp
-    from numba import njit
     import wp_problems
 
     problem = wp_problems.get(name)
@@ -160,27 +149,13 @@ def measure(name, batch, tol, log):
     out["unrolled_nejax_field"] = bare(lambda t, y, a: field(y), unrolled_tsit5())
     out["unrolled_free_field"] = bare(free, unrolled_tsit5())
 
-    rhs = baselines.load(problem).rhs
-
-    @njit
-    def loop_rhs(y, reps):
-        dy = np.zeros_like(y)
-        for _ in range(reps):
-            rhs(y, dy)
-            y[0] += 1e-300 * dy[0]
-        return dy
-
-    y0 = problem.initial_states(w[:1])[0].copy()
-    loop_rhs(y0, 10)
-    reps = 200_000
-    out["numba_rhs_ns"] = median_time(lambda: loop_rhs(y0, reps)) / reps * 1e9
+    out["numba_rhs_ns"] = numba_rhs_ns(problem, problem.initial_states(w[:1])[0])
     Y = problem.initial_states(w)
-    baselines.run("tsit5", problem, Y, problem.t1, 2, rtol=tol, atol=tol)
+    r = baselines.run("tsit5", problem, Y, problem.t1, 2, rtol=tol, atol=tol)  # compiles
     sec = median_time(
         lambda: baselines.run("tsit5", problem, Y, problem.t1, 2, rtol=tol, atol=tol),
         repeats=3,
     )
-    r = baselines.run("tsit5", problem, Y, problem.t1, 2, rtol=tol, atol=tol)
     total_steps = int(r["steps"].sum())
     out["numba_tsit5"] = dict(
         mean_steps=total_steps / batch, ns_per_trajectory_step=sec / total_steps * 1e9

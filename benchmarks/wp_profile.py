@@ -39,10 +39,9 @@ from collections import Counter  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import re  # noqa: E402
-import statistics  # noqa: E402
 import time  # noqa: E402
 
-import numpy as np  # noqa: E402
+from _timing import median_time, numba_rhs_ns  # noqa: E402
 
 
 def count_eqns(jaxpr, hist):
@@ -75,14 +74,6 @@ def hlo_stats(text):
                 all_instructions=total, fusion_computations=text.count("fused_computation"))
 
 
-def median_time(fn, repeats=5, inner=1):
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        times.append((time.perf_counter() - t) / inner)
-    return statistics.median(times)
 
 
 def profile(name, args, log):
@@ -91,7 +82,6 @@ def profile(name, args, log):
     import equinox as eqx
     import jax
     import jax.numpy as jnp
-    from numba import njit
     import wp_problems
 
     import nejax as nx
@@ -131,20 +121,7 @@ def profile(name, args, log):
         sec = median_time(lambda sb=sb: jax.block_until_ready(field(sb)), repeats=7, inner=20)
         evals[b] = sec / b * 1e9
     out["nejax_field_ns_per_trajectory_eval"] = evals
-    rhs = baselines.load(problem).rhs
-
-    @njit
-    def loop_rhs(y, reps):
-        dy = np.zeros_like(y)
-        for _ in range(reps):
-            rhs(y, dy)
-            y[0] += 1e-300 * dy[0]
-        return dy
-
-    y0 = problem.initial_states(w[:1])[0].copy()
-    loop_rhs(y0, 10)
-    reps = 200_000
-    out["numba_rhs_ns"] = median_time(lambda: loop_rhs(y0, reps), repeats=5) / reps * 1e9
+    out["numba_rhs_ns"] = numba_rhs_ns(problem, problem.initial_states(w[:1])[0])
     log(f"  field: nejax {', '.join(f'B={b}: {v:.0f}' for b, v in evals.items())} ns per "
         f"trajectory-evaluation; numba rhs {out['numba_rhs_ns']:.0f} ns")
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from ._closed_loop import ClosedLoop, LoopState
 from ._custom_types import Array
+from ._sets import live_entries
 
 
 class Coordinates(NamedTuple):
@@ -55,12 +56,11 @@ def coordinates(loop: ClosedLoop) -> Coordinates:
     r, q = agents.max_order, agents.exosystem_size
     sizes = np.asarray(game.action_sizes)
     orders = np.asarray(agents.orders)
-    qs = np.asarray(agents.exosystem_sizes)
     act = np.arange(m)[None, :] < sizes[:, None]
     der = (np.arange(r - 1)[None, :, None] < (orders[:, None, None] - 1)) & act[
         :, None, :
     ]
-    exo = np.arange(q)[None, :] < qs[:, None]
+    exo = live_entries(agents.exosystem_sizes, q)
     est = None
     if loop.partial_information:
         est = np.nonzero(~loop.own_block_mask())

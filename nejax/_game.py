@@ -397,8 +397,9 @@ def _scalar_own_derivatives(game: Game, stacked: Stacked) -> Optional[PaddedActi
     a cost has no forward-mode rule (a `jax.custom_vjp`), for `jax.grad` to take over.
 
     Forward mode needs no scatter into the profile, which reverse mode makes for the
-    agent's own entry under `vmap`: on the OSNR game this halves the cost of the
-    closed loop's vector field (`benchmarks/wp_profile.py`)."""
+    agent's own entry under `vmap`: on the OSNR game it took the closed loop's
+    vector field from 497 to 262 ns per trajectory-evaluation
+    (`benchmarks/wp_floor.py`, `benchmarks/RESULTS.md`)."""
     n_agents = game.num_agents
     units = jnp.asarray(np.eye(n_agents), stacked.dtype)
     try:
@@ -425,7 +426,8 @@ def _scalar_own_derivatives(game: Game, stacked: Stacked) -> Optional[PaddedActi
 
 
 def pseudo_gradient(game: Game, x: Profile) -> Profile:
-    """The pseudo-gradient $F(x) = \\mathrm{col}(\\nabla_i J_i(x))$, from `jax.grad`.
+    """The pseudo-gradient $F(x) = \\mathrm{col}(\\nabla_i J_i(x))$, by automatic
+    differentiation of the costs (see `own_gradients`).
 
     **Arguments:**
 

@@ -207,7 +207,6 @@ def _quadratic_values(quad: QuadraticLoss, w0s: Array) -> Array:
     return jax.vmap(lambda w: _value(quad, w))(w0s)
 
 
-
 def tuning_loss_and_grad(
     params: GainParameters,
     game: Game,

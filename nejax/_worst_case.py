@@ -72,7 +72,7 @@ from ._exact import (
 from ._game import equilibrium_or_given, Game
 from ._graph import check_graphs, Graph
 from ._losses import loss_function
-from ._sets import Ball, Box, sample_w
+from ._sets import Ball, Box, live_entries, sample_w
 from ._simulate import simulate
 from ._solution import Solution
 
@@ -679,7 +679,7 @@ def worst_case(
     key = jax.random.key(0) if key is None else key
     check.prng_key("key", key)
     shape = (n_a, agents.exosystem_size)
-    live = np.arange(shape[1])[None, :] < np.asarray(agents.exosystem_sizes)[:, None]
+    live = live_entries(agents.exosystem_sizes, shape[1])
     _check_shape(W, shape)
 
     exact_ok = isinstance(loss, str) and loss in EXACT_LOSSES
