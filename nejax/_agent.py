@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _validate as check
-from ._custom_types import Array, Float
+from ._custom_types import Array, Bool, Float
 from ._disturbance import Exosystem, observer_gain
 
 
@@ -99,11 +99,12 @@ class Agents(eqx.Module):
     - `K`: the observer gain $K_i$ of shape `(q_i, n_i)`, instead of `observer_poles`:
       one 2-D array shared by all, or a list of them, one per agent.
     - `internal_model`: `False` gives the paper's gradient-play baselines (no $\\xi_i$);
-      shared by all agents.
+      shared by all agents. It is data, not structure (a boolean array): the
+      baseline runs the compiled program of the internal-model loop.
     """
 
     orders: tuple[int, ...] = eqx.field(static=True)
-    internal_model: bool = eqx.field(static=True)
+    internal_model: Bool[np.ndarray, ""]
     disturbance_dims: tuple[int, ...] = eqx.field(static=True)
     exosystem_sizes: tuple[int, ...] = eqx.field(static=True)
     coefficients: Float[Array, "agents order_minus_one"]
@@ -229,7 +230,7 @@ class Agents(eqx.Module):
             return array(xp.stack([_pad2(xp, b, rows, cols) for b in blocks]))
 
         self.orders = tuple(orders)
-        self.internal_model = check.boolean("internal_model", internal_model)
+        self.internal_model = np.asarray(check.boolean("internal_model", internal_model))
         self.disturbance_dims = tuple(
             e.output_size if e is not None else 0 for e in exos
         )
@@ -281,11 +282,30 @@ class Agents(eqx.Module):
                 return jnp.broadcast_to(x, (num_agents,) + x.shape[1:])
             return check.to_device(np.broadcast_to(np.asarray(x), (num_agents,) + x.shape[1:]))
 
-        new = jax.tree_util.tree_map(tile, self)
+        # The per-agent arrays get a row per agent; the shared flag stays as it is.
+        flag = self.internal_model
+        new = jax.tree_util.tree_map(tile, eqx.tree_at(lambda a: a.internal_model, self, None))
+        object.__setattr__(new, "internal_model", flag)
         # `new` is a fresh copy, so setting its static fields cannot leak into `self`.
         for name in ("orders", "disturbance_dims", "exosystem_sizes"):
             object.__setattr__(new, name, getattr(self, name) * num_agents)
         return new
+
+
+def structural_internal_model(agents: Agents) -> Agents:
+    """`agents` with `internal_model` as a Python `bool`: structure, not data, for
+    the programs whose layout depends on it (the error coordinates of the exact
+    losses, frequency responses and covariances)."""
+    flag = agents.internal_model
+    if isinstance(flag, bool):
+        return agents
+    if isinstance(flag, jax.core.Tracer):
+        raise ValueError(
+            "`agents.internal_model` is traced (the agents were passed into `jax.jit` "
+            "or `jax.vmap` as an argument), but the exact tools need it concrete: "
+            "build the agents inside the transformed function, or close over them."
+        )
+    return eqx.tree_at(lambda a: a.internal_model, agents, bool(np.asarray(flag)))
 
 
 def _pad2(xp, x: Array, rows: int, cols: int) -> Array:

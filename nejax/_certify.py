@@ -30,6 +30,7 @@ from ._error_coordinates import (
 )
 from ._game import equilibrium_or_given, Game, pseudo_gradient
 from ._graph import Graph
+from ._program import program
 
 
 _AFFINE_RTOL = 1e-8
@@ -280,16 +281,6 @@ def _row_blocks(game: Game) -> list[np.ndarray]:
     return [o + np.arange(s) for o, s in zip(game.offsets, game.action_sizes)]
 
 
-def _constants(game: Game, J: Array) -> tuple[Array, Array, Array]:
-    """`(mu, theta, theta_extended)` of one Jacobian."""
-    mu = jnp.linalg.eigvalsh(0.5 * (J + J.T))[0]
-    theta = jnp.linalg.norm(J, 2)
-    theta_ext = jnp.max(
-        jnp.stack([jnp.linalg.norm(J[rows], 2) for rows in _row_blocks(game)])
-    )
-    return mu, theta, theta_ext
-
-
 def _in_domain(game: Game, flat: Array) -> Array:
     """Whether $F$ is finite at `flat`. A cost that is NaN outside its domain can have
     a finite (zero) Jacobian there, so the Jacobian alone cannot tell."""
@@ -298,43 +289,50 @@ def _in_domain(game: Game, flat: Array) -> Array:
     )
 
 
-def _sampled_constants(game: Game, points: Array):
-    def one(p):
-        J = jnp.where(_in_domain(game, p), _flat_jacobian(game, p), jnp.nan)
-        return (J,) + _constants(game, J)
-
-    return jax.vmap(one)(points)
-
-
-@eqx.filter_jit
-def _refine(game: Game, starts: Array, lower: Array, upper: Array, steps: int = 25):
+def _refine(game: Game, starts: np.ndarray, lower: np.ndarray, upper: np.ndarray, steps: int = 25, batch: int = 64):
     """Projected normalised-gradient steps from the worst samples: descent on $\\mu$,
-    ascent on both thetas, keeping the best finite value reached."""
-    width = jnp.max(upper - lower)
-    signs = jnp.array([-1.0, 1.0, 1.0])
+    ascent on both thetas, keeping the best finite value reached. The constants are
+    those of Jacobians by automatic differentiation (`_jacobians`, the program that
+    sampled them); their gradients in the point, by central differences."""
+    width = float(np.max(upper - lower))
+    signs = np.array([-1.0, 1.0, 1.0])
+    n = starts.shape[1]
+    h_fd = 1e-6 * max(1.0, width)
+    eye = np.eye(n)
 
-    def objective(which, p):
-        value = _constants(game, _flat_jacobian(game, p))[which]
-        return jnp.where(_in_domain(game, p), value, jnp.nan)
+    def values(points):
+        """Each constant at each point (NaN outside the domain)."""
+        out = []
+        for lo in range(0, points.shape[0], batch):
+            chunk = points[lo : lo + batch]
+            padded = np.concatenate([chunk, np.repeat(chunk[:1], batch - chunk.shape[0], 0)])
+            J, inside = (np.asarray(a) for a in _jacobians(game, padded))
+            for k in range(chunk.shape[0]):
+                c = _constants_np(game, J[k]) if inside[k] else (np.nan,) * 3
+                out.append(c)
+        return np.asarray(out)
 
-    def run(which, start):
-        value = lambda p: objective(which, p)  # noqa: E731
-        sign = signs[which]
+    p = np.array(starts, float)
+    best = values(p)[np.arange(3), np.arange(3)]
+    for h in 0.1 * width * 0.8 ** np.arange(steps):
+        probes = np.concatenate([p[:, None] + h_fd * eye[None], p[:, None] - h_fd * eye[None]], axis=1)
+        v = values(probes.reshape(-1, n)).reshape(3, 2 * n, 3)
+        grad = np.stack([(v[o, :n, o] - v[o, n:, o]) / (2 * h_fd) for o in range(3)])
+        norm = np.linalg.norm(grad, axis=1, keepdims=True)
+        q = np.clip(p + signs[:, None] * h * grad / (norm + 1e-30), lower, upper)
+        vq = values(q)[np.arange(3), np.arange(3)]
+        better = np.isfinite(vq) & np.all(np.isfinite(grad), axis=1) & (signs * vq > signs * best)
+        p = np.where(better[:, None], q, p)
+        best = np.where(better, vq, best)
+    return tuple(float(b) for b in best)
 
-        def step(carry, h):
-            p, best = carry
-            g = jax.grad(value)(p)
-            g = g / (jnp.linalg.norm(g) + 1e-30)
-            q = jnp.clip(p + sign * h * g, lower, upper)
-            v = value(q)
-            better = jnp.isfinite(v) & (sign * v > sign * best)
-            return (jnp.where(better, q, p), jnp.where(better, v, best)), None
 
-        hs = 0.1 * width * 0.8 ** jnp.arange(steps)
-        (_, best), _ = jax.lax.scan(step, (start, value(start)), hs)
-        return best
-
-    return tuple(run(which, starts[which]) for which in range(3))
+def _constants_np(game: Game, J: np.ndarray) -> tuple[float, float, float]:
+    """`(mu, theta, theta_extended)` of one Jacobian (numpy)."""
+    mu = float(np.linalg.eigvalsh(0.5 * (J + J.T))[0])
+    theta = float(np.linalg.norm(J, 2))
+    theta_ext = max(float(np.linalg.norm(J[rows], 2)) for rows in _row_blocks(game))
+    return mu, theta, theta_ext
 
 
 def _region_box(game: Game, x_star: Array, region) -> tuple[np.ndarray, np.ndarray]:
@@ -433,7 +431,7 @@ def _marginally_stable(S: np.ndarray) -> bool:
 # with the exact losses of `_exact.py`.
 
 
-@eqx.filter_jit
+@program("nejax.loop_jacobian")
 def _raw_jacobian(loop: ClosedLoop, state: LoopState):
     """$\\partial f / \\partial y$ and $f$ on the flattened `LoopState`, at `state`."""
     flat, unravel = ravel_pytree(state)
@@ -444,18 +442,21 @@ def _raw_jacobian(loop: ClosedLoop, state: LoopState):
     return jax.jacfwd(f)(flat), f(flat)
 
 
-@eqx.filter_jit
-def _sample_jacobians(game: Game, x_star, lower, upper, key, num_samples: int):
-    u = jax.random.uniform(key, (num_samples, game.num_actions), x_star.dtype)
-    points = jnp.concatenate(
-        [
-            game.to_flat(x_star)[None],
-            lower[None],
-            upper[None],
-            lower[None] + u * (upper - lower)[None],
-        ]
+@program("nejax.pseudo_gradient_jacobians")
+def _jacobians(game: Game, points):
+    """$J_F$ at every point (flat profiles, by `jax.jacfwd`), and whether $F$ is
+    finite there."""
+    return jax.vmap(lambda p: (_flat_jacobian(game, p), _in_domain(game, p)))(points)
+
+
+def _sample_points(game: Game, x_star, lower, upper, key, num_samples: int) -> np.ndarray:
+    """$x^*$, the box's corners and `num_samples` uniform points of it (numpy's
+    generator seeded by the key's bits)."""
+    seed = np.asarray(key, np.uint32).astype(np.uint64)
+    u = np.random.default_rng(seed).uniform(size=(num_samples, game.num_actions))
+    return np.concatenate(
+        [np.asarray(x_star).reshape(1, -1), lower[None], upper[None], lower[None] + u * (upper - lower)[None]]
     )
-    return points, _sampled_constants(game, points)
 
 
 def _all_pairs(loop: ClosedLoop) -> ClosedLoop:
@@ -535,8 +536,8 @@ def certify(
     """
     loop = ClosedLoop(game, agents, graph)
     num_samples = check.integer("num_samples", num_samples, minimum=1)
-    key = jax.random.key(0) if key is None else key
-    check.prng_key("key", key)
+    # `jax.random.PRNGKey(0)`'s data, without a compiled call to make it.
+    key = np.zeros(2, np.uint32) if key is None else check.prng_key("key", key)
     dtype = jnp.result_type(float)
     x_star = equilibrium_or_given(game, x_star, dtype)
     lower, upper = _region_box(game, x_star, region)
@@ -545,18 +546,17 @@ def certify(
     for _ in range(8 if region is None else 1):
         flat_lo = np.asarray(lower, float).reshape(-1)
         flat_hi = np.asarray(upper, float).reshape(-1)
-        points, constants = _sample_jacobians(
-            game, x_star, flat_lo, flat_hi, key, int(num_samples)
-        )
-        points = np.asarray(points)
-        J, mus, thetas, theta_exts = (np.asarray(a) for a in constants)
+        points = _sample_points(game, flat_x, flat_lo, flat_hi, key, int(num_samples))
+        J, in_domain = (np.asarray(a) for a in _jacobians(game, points))
+        J = np.where(in_domain[:, None, None], J, np.nan)
         inside = np.all(np.isfinite(J.reshape(J.shape[0], -1)))
         if inside or not np.isfinite(J[0]).all():
             break
         # The default box reaches out of the cost's domain: halve it around x*.
-        lower = game.to_profile(jnp.asarray((flat_x + flat_lo) / 2))
-        upper = game.to_profile(jnp.asarray((flat_x + flat_hi) / 2))
-        lower, upper = np.asarray(lower), np.asarray(upper)
+        lower = ((flat_x + flat_lo) / 2).reshape(game.profile_shape)
+        upper = ((flat_x + flat_hi) / 2).reshape(game.profile_shape)
+    constants = [_constants_np(game, j) if np.all(np.isfinite(j)) else (np.nan,) * 3 for j in J]
+    mus, thetas, theta_exts = (np.asarray(c) for c in zip(*constants))
     equilibrium = loop.equilibrium(x_star)
     A_raw, f_raw = (np.asarray(a) for a in _raw_jacobian(_all_pairs(loop), equilibrium))
     P, T = _change_of_coordinates(loop, equilibrium)
@@ -578,17 +578,14 @@ def certify(
             np.where(finite, v, s * np.inf)
             for v, s in ((mus, 1), (thetas, -1), (theta_exts, -1))
         ]
-        starts = jnp.stack(
+        starts = np.stack(
             [
                 points[int(np.argmin(masked[0]))],
                 points[int(np.argmax(masked[1]))],
                 points[int(np.argmax(masked[2]))],
             ]
         )
-        r_mu, r_th, r_te = (
-            float(v)
-            for v in _refine(game, starts, jnp.asarray(flat_lo), jnp.asarray(flat_hi))
-        )
+        r_mu, r_th, r_te = _refine(game, starts, flat_lo, flat_hi, batch=points.shape[0])
         mu = min(mu, r_mu) if np.isfinite(r_mu) else mu
         theta = max(theta, r_th) if np.isfinite(r_th) else theta
         theta_ext = max(theta_ext, r_te) if np.isfinite(r_te) else theta_ext

@@ -10,7 +10,8 @@ import numpy as np
 from ._agent import Agents
 from ._custom_types import Array, ArrayLike, Float
 from ._game import as_profile, cost_values, Game, own_gradients, pseudo_gradient
-from ._graph import apply_laplacian, Graph, is_connected
+from ._graph import apply_laplacian, Graph, is_connected, with_canonical_edges
+from ._program import program
 from ._validate import to_device
 
 
@@ -110,6 +111,7 @@ class ClosedLoop(eqx.Module):
                     "communication graph (lambda_2 > 0); add edges or use full "
                     "information (`graph=None`)."
                 )
+            graph = with_canonical_edges(graph)
         self.game = game
         self.agents = agents
         self.graph = graph
@@ -196,15 +198,18 @@ class ClosedLoop(eqx.Module):
 
         grads = own_gradients(game, stacked)
         feedback = grads + sigma / divisor[:, None] + consensus_own
-        if agents.internal_model:
-            zeta = jnp.einsum("nqm,nm->nq", agents.K, top) + state.observer
-            u = -feedback - jnp.einsum("nmq,nq->nm", agents.D, zeta)
-            observer_dot = jnp.einsum("nqp,np->nq", agents.S, zeta) + jnp.einsum(
-                "nqm,nm->nq", agents.K, feedback
-            )
-        else:
-            u = -feedback
-            observer_dot = jnp.zeros_like(state.observer)
+        # `internal_model` is data (one program for both): without it the observer
+        # is frozen and its estimate is not fed back.
+        internal_model = jnp.asarray(agents.internal_model)
+        zeta = jnp.einsum("nqm,nm->nq", agents.K, top) + state.observer
+        estimate = jnp.einsum("nmq,nq->nm", agents.D, zeta)
+        u = -feedback - jnp.where(internal_model, estimate, 0.0)
+        observer_dot = jnp.where(
+            internal_model,
+            jnp.einsum("nqp,np->nq", agents.S, zeta)
+            + jnp.einsum("nqm,nm->nq", agents.K, feedback),
+            0.0,
+        )
         d = jnp.einsum("nmq,nq->nm", agents.D, state.exosystem)
         exosystem_dot = jnp.einsum("nqp,np->nq", agents.S, state.exosystem)
         z_dot = jnp.einsum("nkj,njm->nkm", chain_matrix, z) + top_sel[:, :, None] * (
@@ -224,12 +229,11 @@ class ClosedLoop(eqx.Module):
 
     def disturbance_estimate(self, state: LoopState) -> Float[Array, "agents m"]:
         """$\\hat d_i = D_i (K_i v_i^{r-1} + \\xi_i)$ (zero without internal model)."""
-        if not self.agents.internal_model:
-            return jnp.zeros_like(state.actions)
         _, _, top_sel, _ = self._order_structure()
         top = jnp.einsum("nk,nkm->nm", top_sel, self._chain_states(state))
         zeta = jnp.einsum("nqm,nm->nq", self.agents.K, top) + state.observer
-        return jnp.einsum("nmq,nq->nm", self.agents.D, zeta)
+        estimate = jnp.einsum("nmq,nq->nm", self.agents.D, zeta)
+        return jnp.where(jnp.asarray(self.agents.internal_model), estimate, 0.0)
 
     def observer_error(self, state: LoopState) -> Float[Array, "agents q"]:
         """$\\rho_i = w_i - (K_i v_i^{r-1} + \\xi_i)$, which obeys
@@ -328,16 +332,28 @@ class ClosedLoop(eqx.Module):
         $1_N \\otimes x^*$, and $\\xi_i = -K_i v_i^{r-1}$ so that the observer error
         $\\rho$ is zero (this is $\\xi_i = -K_i x_i^*$ for order-1 agents, whose top
         state is the action itself, and $\\xi_i = 0$ otherwise)."""
+        if not _is_traced((self, x_star)):  # one compiled call, not an op at a time
+            return _equilibrium(self, to_device(np.asarray(x_star, jnp.result_type(float))))
+        return self._equilibrium(x_star)
+
+    def _equilibrium(self, x_star) -> LoopState:
         game = self.game
         flat = game.to_flat(jnp.asarray(x_star))
         est = None
         if self.graph is not None:
             est = jnp.broadcast_to(flat, (game.num_agents, game.num_actions))
         state = self.initial_state(x_star)
-        if self.agents.internal_model:
-            # With w = 0 and xi = 0, observer_error is -K v^{r-1}.
-            state = eqx.tree_at(lambda s: s.observer, state, self.observer_error(state))
+        # With w = 0 and xi = 0, observer_error is -K v^{r-1}.
+        observer = jnp.where(
+            jnp.asarray(self.agents.internal_model), self.observer_error(state), 0.0
+        )
+        state = eqx.tree_at(lambda s: s.observer, state, observer)
         return eqx.tree_at(lambda s: s.estimates, state, est, is_leaf=lambda x: x is None)
+
+
+@program("nejax.equilibrium")
+def _equilibrium(loop: ClosedLoop, x_star) -> LoopState:
+    return loop._equilibrium(x_star)
 
 
 # The stop conditions `simulate` and `montecarlo` share (diffrax events).

@@ -2,7 +2,7 @@
 
 from typing import Union
 
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 import numpy as np
 
 
@@ -16,6 +16,7 @@ Stacked = Float[Array, "agents n"]
 __all__ = [
     "Array",
     "ArrayLike",
+    "Bool",
     "FlatProfile",
     "Float",
     "Int",

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._agent import structural_internal_model
 from ._closed_loop import ClosedLoop, LoopState
 from ._custom_types import Array
 from ._sets import live_entries
@@ -64,7 +65,7 @@ def coordinates(loop: ClosedLoop) -> Coordinates:
     est = None
     if loop.partial_information:
         est = np.nonzero(~loop.own_block_mask())
-    obs = np.nonzero(exo) if agents.internal_model else None
+    obs = np.nonzero(exo) if structural_internal_model(agents).internal_model else None
     return Coordinates(np.nonzero(act), np.nonzero(der), est, obs, np.nonzero(exo))
 
 

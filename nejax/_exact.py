@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _validate as check
-from ._agent import Agents
+from ._agent import Agents, structural_internal_model
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, Float, Int, RealScalarLike
 from ._error_coordinates import coordinates, traced_change_of_coordinates
@@ -51,6 +51,7 @@ from ._game import Game, own_gradients
 from ._graph import Graph
 from ._linear import affine_parts, expm, flat_vector_field
 from ._lyapunov import solve_lyapunov
+from ._program import program
 from ._sets import Ball, Box, live_entries
 
 
@@ -84,7 +85,6 @@ STATUS_REASONS = {
 """`QuadraticLoss.status` codes and what they mean."""
 
 _AFFINE_RTOL = 1e-9
-_CHECK_KEY = np.array([0, 1234], dtype=np.uint32)  # `jax.random.PRNGKey(1234)`
 
 
 class QuadraticLoss(eqx.Module):
@@ -147,7 +147,7 @@ class QuadraticLoss(eqx.Module):
         return _expectation(self, W)
 
 
-@eqx.filter_jit
+@program("nejax.exact.value")
 def _value(quad: QuadraticLoss, w0: Array) -> Array:
     w = jnp.where(quad.live, w0, 0.0)
     value = (
@@ -156,7 +156,7 @@ def _value(quad: QuadraticLoss, w0: Array) -> Array:
     return _by_status(quad.status, value, quad.c, jnp.any(w != 0.0))
 
 
-@eqx.filter_jit
+@program("nejax.exact.expectation")
 def _expectation(quad: QuadraticLoss, W) -> Array:
     shape = quad.m.shape
     mean = jnp.where(quad.live, W.mean(shape), 0.0)
@@ -192,38 +192,35 @@ def _check_set(W, name: str, what: str) -> None:
 # Checks on the host.
 
 
-@eqx.filter_jit
-def _gradient_second_difference(game: Game, key: Array):
-    n_a, n = game.num_agents, game.num_actions
-    k1, k2, k3 = jax.random.split(key, 3)
-    dtype = jnp.result_type(float)
-    y1 = jax.random.normal(k1, (n_a, n), dtype)
-    y2 = jax.random.normal(k2, (n_a, n), dtype)
-    v = jax.random.normal(k3, (n_a, n), dtype)
+@program("nejax.gradient_second_difference")
+def _gradient_second_difference(game: Game, draws: Array):
+    y1, y2, v = draws[0], draws[1], draws[2]
     values = jax.vmap(lambda s: own_gradients(game, s))(
         jnp.stack([y1 + v, y1, y2 + v, y2])
     )
     return values[0] - values[1] - values[2] + values[3], jnp.max(jnp.abs(values))
 
 
-def is_quadratic(game: Game, *, key: Optional[Array] = None) -> bool:
+def is_quadratic(game: Game, *, seed: int = 1234) -> bool:
     """Whether every agent's own gradient $\\nabla_i J_i$ is affine (the game is
     quadratic), so that the closed loop is affine.
 
     The same test as `nejax._linear.is_affine`, on the part of the closed loop that can
     be nonlinear: the second difference $g(y_1 + v) - g(y_1) - g(y_2 + v) + g(y_2)$ of
-    the own gradients $g$ at random stacked profiles is zero (to `1e-9` of the largest
-    $|g|$) for an affine $g$ and non-zero with probability one otherwise. Non-finite
-    values (a cost evaluated outside its domain) count as not quadratic. Needs concrete
-    game parameters.
+    the own gradients $g$ at random stacked profiles (standard normal draws of numpy's
+    generator seeded with `seed`) is zero (to `1e-9` of the largest $|g|$) for an
+    affine $g$ and non-zero with probability one otherwise. Non-finite values (a cost
+    evaluated outside its domain) count as not quadratic. Needs concrete game
+    parameters.
     """
-    key = _CHECK_KEY if key is None else key
+    shape = (3, game.num_agents, game.num_actions)
+    draws = np.random.default_rng(seed).standard_normal(shape)
     if isinstance(jnp.zeros(()), jax.core.Tracer):  # called while tracing (inside jit)
         # Evaluate now all the same: the game is static data.
         with jax.ensure_compile_time_eval():
-            diff, size = _gradient_second_difference(game, key)
+            diff, size = _gradient_second_difference.fn(game, jnp.asarray(draws))
     else:
-        diff, size = _gradient_second_difference(game, key)
+        diff, size = _gradient_second_difference(game, draws)
     diff, size = np.asarray(diff), np.asarray(size)
     if not (np.all(np.isfinite(diff)) and np.isfinite(size)):
         return False
@@ -340,7 +337,12 @@ def exact_loss(
     )
     # Shapes are checked while tracing, before anything compiles.
     quad = _exact_loss(
-        game, agents, graph, initial, horizon, jnp.asarray(loss == "itse")
+        game,
+        structural_internal_model(agents),
+        graph,
+        initial,
+        horizon,
+        jnp.asarray(loss == "itse"),
     )
     return dataclasses.replace(quad, loss=loss)
 
@@ -379,7 +381,7 @@ def _initial_array(name: str, value):
     return jnp.asarray(check.finite_array(name, value), jnp.result_type(float))
 
 
-@eqx.filter_jit
+@program("nejax.exact.exact_loss")
 def _exact_loss(game, agents, graph, initial, horizon, itse) -> QuadraticLoss:
     # ISE and ITSE, finite and infinite horizons share this one compilation.
     return quadratic_loss(game, agents, graph, loss=itse, t1=horizon, **initial)

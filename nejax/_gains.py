@@ -11,9 +11,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _validate as check
 from ._agent import Agents
 from ._custom_types import Array, Float
 from ._disturbance import Exosystem, observer_gain
+from ._program import program
 
 
 class GainParameters(eqx.Module):
@@ -184,8 +186,23 @@ def agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
     return _agents_from_gains(params, agents.broadcast(leaves[0].shape[0]))
 
 
-@eqx.filter_jit
+@program("nejax.agents_from_gains")
+def _agents_from_gains_program(params: GainParameters, agents: Agents) -> dict:
+    out = traced_agents_from_gains(params, agents)
+    return dict(K=out.K, coefficients=out.coefficients)
+
+
 def _agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
+    if check.is_traced((params, agents)):
+        return traced_agents_from_gains(params, agents)
+    arrays = _agents_from_gains_program(params, agents)
+    return eqx.tree_at(
+        lambda a: (a.K, a.coefficients), agents, (arrays["K"], arrays["coefficients"])
+    )
+
+
+def traced_agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
+    """`agents_from_gains` without a compiled call (inside a traced function)."""
     n_a = agents.num_agents
     dtype = agents.K.dtype
     K, coefficients = agents.K, agents.coefficients

@@ -19,6 +19,7 @@ from ._custom_types import (
     Profile,
     Stacked,
 )
+from ._program import program
 from ._progress import announce_compilation
 
 
@@ -236,6 +237,12 @@ class Game(eqx.Module):
         nd = len(self.profile_shape)
         return profile.reshape(profile.shape[: profile.ndim - nd] + (self.num_actions,))
 
+    def _program_description(self) -> str:
+        """What a compiled program built on this game depends on: the jaxprs of the
+        costs and of the own gradients (with their captured constants) at the
+        profile shape, the parameters' shapes (`nejax._program`)."""
+        return _game_description(self)
+
     def nash_equilibrium(
         self,
         x0: Optional[ArrayLike] = None,
@@ -249,6 +256,40 @@ class Game(eqx.Module):
         return nash_equilibrium(
             self, x0, rtol=rtol, atol=atol, max_steps=max_steps, tol=tol
         )
+
+
+_DESCRIPTIONS: dict = {}
+
+
+def _game_description(game: Game) -> str:
+    params = jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.result_type(a)), game.params
+    )
+    key = (game.costs, game.action_sizes, game.vectorised, str(params))
+    text = _DESCRIPTIONS.get(key)
+    if text is None:
+        from ._program import jaxpr_text
+
+        dtype = jnp.result_type(float)
+        x = jax.ShapeDtypeStruct(game.profile_shape, dtype)
+        stacked = jax.ShapeDtypeStruct((game.num_agents, game.num_actions), dtype)
+
+        def with_params(p):
+            return eqx.tree_at(lambda g: g.params, game, p, is_leaf=lambda v: v is None)
+
+        costs = jax.make_jaxpr(lambda x, p: cost_values(with_params(p), x))(x, params)
+        grads = jax.make_jaxpr(lambda s, p: own_gradients(with_params(p), s))(stacked, params)
+        text = "\n".join(
+            [
+                f"game:{game.num_agents}:{game.action_sizes}:{game.vectorised}:{params}",
+                jaxpr_text(costs),
+                jaxpr_text(grads),
+            ]
+        )
+        if len(_DESCRIPTIONS) > 256:
+            _DESCRIPTIONS.clear()
+        _DESCRIPTIONS[key] = text
+    return text
 
 
 def _check_costs(game: "Game", hint: str) -> None:
@@ -524,7 +565,11 @@ def nash_equilibrium(
             "`max_steps`.",
         )
 
-    x_star, res, inside, J, res0 = jax.device_get(_newton(game, x0, rtol, atol, max_steps))
+    # Tolerances are data: another tolerance reuses the compiled solver.
+    rtol_a, atol_a = check.to_device(rtol, dtype), check.to_device(atol, dtype)
+    x_star, res, inside, J, res0 = jax.device_get(
+        _newton(game, x0, rtol_a, atol_a, max_steps)
+    )
     if not np.isfinite(res0):
         raise ValueError(
             "`x0`: a cost or the pseudo-gradient F is NaN or inf at the initial guess; "
@@ -537,13 +582,13 @@ def nash_equilibrium(
     tried = [f"Newton: {float(res):.3e}"]
     if not found(x_star, res):
         x_star, res, inside, J = jax.device_get(
-            _trust_region(game, x0, rtol, atol, max_steps)
+            _trust_region(game, x0, rtol_a, atol_a, max_steps)
         )
         tried.append(f"trust-region dogleg: {float(res):.3e}")
     if not found(x_star, res):
-        x_flow = _gradient_flow(game, x0, rtol, atol)
+        x_flow = _gradient_flow(game, x0, rtol_a, atol_a)
         x_star, res, inside, J, _ = jax.device_get(
-            _newton(game, x_flow, rtol, atol, max_steps)
+            _newton(game, x_flow, rtol_a, atol_a, max_steps)
         )
         tried.append(f"pseudo-gradient flow + Newton: {float(res):.3e}")
     if not found(x_star, res):
@@ -584,8 +629,8 @@ def _root_find(game: Game, solver, x0: Array, max_steps: int):
     return x, jnp.linalg.norm(residual(sol.value, None)), inside, _jacobian_at(game, x)
 
 
-@eqx.filter_jit
-def _newton(game: Game, x0: Array, rtol: float, atol: float, max_steps: int):
+@program("nejax.nash_equilibrium.newton")
+def _newton(game: Game, x0: Array, rtol: Array, atol: Array, max_steps: int):
     """The Newton root (see `_root_find`) and the residual at `x0`, NaN when a cost is
     not finite there (outside its domain)."""
     announce_compilation("Newton's method for the Nash equilibrium")
@@ -595,13 +640,13 @@ def _newton(game: Game, x0: Array, rtol: float, atol: float, max_steps: int):
     return out + (res0,)
 
 
-@eqx.filter_jit
-def _trust_region(game: Game, x0: Array, rtol: float, atol: float, max_steps: int):
+@program("nejax.nash_equilibrium.trust_region")
+def _trust_region(game: Game, x0: Array, rtol: Array, atol: Array, max_steps: int):
     announce_compilation("a trust-region method for the Nash equilibrium (Newton stalled)")
     return _root_find(game, optx.Dogleg(rtol=rtol, atol=atol), x0, 4 * max_steps)
 
 
-@eqx.filter_jit
+@program("nejax.game.solve_traced")
 def _solve_traced(game: Game, x0, rtol, atol, max_steps, tol):
     x, res, _, _ = _root_find(game, optx.Newton(rtol=rtol, atol=atol), x0, max_steps)
     return jax.lax.cond(
@@ -611,8 +656,8 @@ def _solve_traced(game: Game, x0, rtol, atol, max_steps, tol):
     )
 
 
-@eqx.filter_jit
-def _gradient_flow(game: Game, x0: Array, rtol: float, atol: float) -> Array:
+@program("nejax.nash_equilibrium.flow")
+def _gradient_flow(game: Game, x0: Array, rtol: Array, atol: Array) -> Array:
     """$x$ at the steady state of $\\dot x = -F(x)$ from `x0` (or where the solve
     stopped)."""
     import diffrax

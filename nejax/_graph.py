@@ -250,12 +250,45 @@ def apply_laplacian(graph: Graph, values: Float[Array, "nodes ..."]) -> Array:
     values = jnp.asarray(values)
     n = graph.num_nodes
     num_edges = graph.senders.shape[-1]
-    if n <= 32 or num_edges * 4 >= n * n:
+    if n <= DENSE_NODES or num_edges * 4 >= n * n:
         flat = values.reshape(n, -1)
         return (laplacian(graph) @ flat).reshape(values.shape)
     w = graph.weights.reshape((-1,) + (1,) * (values.ndim - 1))
     diff = w * (values[graph.senders] - values[graph.receivers])
     return jax.ops.segment_sum(diff, graph.senders, num_segments=n)
+
+
+DENSE_NODES = 32
+"""Up to this many nodes the Laplacian is applied as a dense product."""
+
+
+def with_canonical_edges(graph: Graph) -> Graph:
+    """The same graph (or `Graph.stack` batch) with an edge list whose length depends
+    on the number of nodes only, so that every graph on `N` nodes runs one compiled
+    program: every ordered pair up to `DENSE_NODES` nodes (where the Laplacian is a
+    dense product anyway), else the edges padded to a power of two with the
+    zero-weight pair `(0, 0)`, which adds exactly nothing. Traced graphs are returned
+    as they are."""
+    if check.is_traced((graph.adjacency, graph.senders)):
+        return graph
+    n = graph.num_nodes
+    senders = np.asarray(graph.senders).reshape(-1, graph.senders.shape[-1])[0]
+    receivers = np.asarray(graph.receivers).reshape(-1, graph.receivers.shape[-1])[0]
+    if n <= DENSE_NODES:
+        s, r = np.nonzero(~np.eye(n, dtype=bool))
+    else:
+        size = max(1, min(n * n, 1 << max(0, int(senders.size - 1).bit_length())))
+        s = np.zeros(size, np.int32)
+        r = np.zeros(size, np.int32)
+        s[: senders.size], r[: receivers.size] = senders, receivers
+    if s.size == senders.size and np.array_equal(s, senders) and np.array_equal(r, receivers):
+        return graph
+    batch = graph.adjacency.shape[:-2]
+    return Graph(
+        graph.adjacency,
+        senders=np.broadcast_to(s.astype(np.int32), batch + s.shape),
+        receivers=np.broadcast_to(r.astype(np.int32), batch + r.shape),
+    )
 
 
 def check_graphs(graphs: Graph, num_agents: int) -> None:

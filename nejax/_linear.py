@@ -9,13 +9,14 @@ $\\bar A = [[A, c], [0, 0]]$ the trajectory is exactly $z(t) = e^{\\bar A t} z(0
 from collections.abc import Callable
 import functools
 
-import equinox as eqx
 import jax
 from jax.flatten_util import ravel_pytree
 import jax.numpy as jnp
+import numpy as np
 
 from ._closed_loop import ClosedLoop, LoopState
 from ._custom_types import Array, Float
+from ._program import program
 
 
 def flat_vector_field(
@@ -50,33 +51,33 @@ def augmented_matrix(loop: ClosedLoop, template: LoopState) -> Float[Array, "d+1
     return jnp.concatenate([top, jnp.zeros((1, d + 1), A.dtype)], axis=0)
 
 
-@eqx.filter_jit
-def _second_difference(loop: ClosedLoop, template: LoopState, key: Array):
+@program("nejax.second_difference")
+def _second_difference(loop: ClosedLoop, template: LoopState, draws: Array):
     f, y, _ = flat_vector_field(loop, template)
     scale = 1.0 + jnp.max(jnp.abs(y))
-    k1, k2, k3 = jax.random.split(key, 3)
-    y1 = y + scale * jax.random.normal(k1, y.shape, y.dtype)
-    y2 = y + scale * jax.random.normal(k2, y.shape, y.dtype)
-    v = scale * jax.random.normal(k3, y.shape, y.dtype)
+    y1, y2, v = y + scale * draws[0], y + scale * draws[1], scale * draws[2]
     values = jax.vmap(f)(jnp.stack([y1 + v, y1, y2 + v, y2]))
     return values[0] - values[1] - values[2] + values[3], jnp.max(jnp.abs(values))
 
 
 def is_affine(
-    loop: ClosedLoop, template: LoopState, *, key: Array, rtol: float = 1e-9
+    loop: ClosedLoop, template: LoopState, *, seed: int = 1234, rtol: float = 1e-9
 ) -> bool:
     """Whether the closed loop is affine in its state, $f(y) = A y + c$.
 
     Checked by the second difference $f(y_1 + v) - f(y_1) - f(y_2 + v) + f(y_2)$ at
-    random $y_1, y_2, v$ (at the state's own scale), which is zero (to rounding,
-    `rtol` times the largest $|f|$) for an affine $f$ and non-zero with probability
-    one otherwise. A quadratic game with nejax's (always linear) agents passes.
-    Non-finite values (a cost evaluated outside its domain) count as not affine.
+    random $y_1, y_2, v$ (standard normal draws from numpy's generator seeded with
+    `seed`, at the state's own scale), which is zero (to rounding, `rtol` times the
+    largest $|f|$) for an affine $f$ and non-zero with probability one otherwise. A
+    quadratic game with nejax's (always linear) agents passes. Non-finite values (a
+    cost evaluated outside its domain) count as not affine.
     """
-    diff, size = jax.device_get(_second_difference(loop, template, key))
-    if not (bool(jnp.all(jnp.isfinite(diff))) and bool(jnp.isfinite(size))):
+    size = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(template))
+    draws = np.random.default_rng(seed).standard_normal((3, size))
+    diff, scale = jax.device_get(_second_difference(loop, template, draws))
+    if not (np.all(np.isfinite(diff)) and np.isfinite(scale)):
         return False
-    return bool(jnp.max(jnp.abs(diff)) <= rtol * max(1.0, float(size)))
+    return bool(np.max(np.abs(diff), initial=0.0) <= rtol * max(1.0, float(scale)))
 
 
 def propagate(

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _validate as check
-from ._agent import Agents
+from ._agent import Agents, structural_internal_model
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, Float
 from ._error_coordinates import coordinates, traced_change_of_coordinates
@@ -52,6 +52,7 @@ from ._graph import Graph
 from ._linear import expm, flat_vector_field
 from ._lyapunov import solve_lyapunov
 from ._noise import check_noise, diffusion_matrix, Noise, top_injection
+from ._program import program
 
 
 def error_model(loop: ClosedLoop, x_star: Array):
@@ -113,7 +114,7 @@ class StationaryCovariance(eqx.Module):
         return _transient(self, jnp.asarray(ts, self.A.dtype))
 
 
-@eqx.filter_jit
+@program("nejax.linear_response.transient")
 def _transient(cov: StationaryCovariance, ts: Array) -> Array:
     n = cov.num_actions
 
@@ -163,10 +164,17 @@ def stationary_covariance(
         )
     check_noise(noise, loop)
     x_flat, exact = _equilibrium(game, x_star)
-    return _stationary_covariance(loop, noise, x_flat, exact)
+    return _stationary_covariance(_structural(loop), noise, x_flat, exact)
 
 
-@eqx.filter_jit
+def _structural(loop: ClosedLoop) -> ClosedLoop:
+    """`loop` with its `internal_model` flag as structure (the error coordinates'
+    layout depends on it)."""
+    agents = structural_internal_model(loop.agents)
+    return eqx.tree_at(lambda lp: lp.agents, loop, agents)
+
+
+@program("nejax.linear_response.stationary_covariance")
 def _stationary_covariance(loop, noise, x_flat, exact):
     x_star = loop.game.to_profile(x_flat)
     A, P, n_x, equilibrium = error_model(loop, x_star)
@@ -259,10 +267,10 @@ def frequency_response(
             raise ValueError(f"`omegas` must be >= 0 (angular frequencies), got {w}.")
         w = check.to_device(w, jnp.result_type(float))
     x_flat, exact = _equilibrium(game, x_star)
-    return _frequency_response(loop, w, x_flat, exact)
+    return _frequency_response(_structural(loop), w, x_flat, exact)
 
 
-@eqx.filter_jit
+@program("nejax.linear_response.frequency_response")
 def _frequency_response(loop, omegas, x_flat, exact):
     game = loop.game
     x_star = game.to_profile(x_flat)

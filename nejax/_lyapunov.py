@@ -47,11 +47,11 @@ $A^\\top$) gives $\\bar A = -(X Y^\\top + X^\\top Y)$ and $\\bar Q = -Y$. Revers
 only (`jax.grad`, `jax.vjp`); `jax.jvp` is not defined for it.
 """
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from ._custom_types import Array, Float
+from ._program import Program
 
 
 _MAX_ITERATIONS = 100
@@ -153,4 +153,4 @@ def solve_lyapunov(
     return _solve_jit(A.astype(dtype), Q.astype(dtype))
 
 
-_solve_jit = eqx.filter_jit(_solve)
+_solve_jit = Program(_solve, "nejax.lyapunov.solve")

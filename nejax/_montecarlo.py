@@ -18,7 +18,7 @@ from ._checkpoint import Checkpoint, Fingerprint, prepare_folder, versions
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._game import cost_values, equilibrium_or_given, Game, nash_equilibrium
-from ._graph import check_graphs, Graph
+from ._graph import check_graphs, Graph, with_canonical_edges
 from ._montecarlo_result import MonteCarloResult
 from ._noise import Noise
 from ._noise_statistics import from_chunks
@@ -83,10 +83,11 @@ def montecarlo(
       `n` samples, `key` required), or an explicit array of shape `(n, N, q)`.
     - `n`: the number of trajectories (default: the length of an explicit `W`).
     - `t1`: the final time (the loop starts at 0).
-    - `key`: PRNG key for sampling `W` (all `n` samples are drawn at once, before
-      the chunks) and random graphs (trajectory `i`'s graph from `fold_in(key, i)`),
-      so the *inputs* of trajectory `i` never depend on `chunk_size`, devices or
-      processes. The *outputs* are bit-identical across chunk sizes, devices and
+    - `key`: PRNG key for sampling `W` (trajectory `i`'s $w(0)$ from
+      `fold_in(fold_in(key, 0), i)`, so a run of `n` trajectories is the start of a
+      longer one) and random graphs (trajectory `i`'s graph from
+      `fold_in(fold_in(key, 1), i)`), so the *inputs* of trajectory `i` never depend
+      on `n`, `chunk_size`, devices or processes. The *outputs* are bit-identical across chunk sizes, devices and
       processes for `method="linear"` and `"vmap"` (each trajectory is computed on
       its own; only the geometric-mean row of `envelope`, a sum over chunks, may
       differ in the last bits); with `"batched"` a chunk shares one step-size sequence, so a
@@ -95,11 +96,12 @@ def montecarlo(
     - `graphs`: `None` (full information), one `Graph`, a stacked batch (`Graph.stack`;
       trajectory `i` runs on graph `i % G`), or `RandomGraphs(...)` (one seeded random
       connected graph per trajectory).
-    - `chunk_size`: trajectories per compiled call (default: `n` split into equal
-      chunks of at most 4096, 16384 on the linear path and 64 for `"batched"` on
-      CPU, measured faster there), rounded up to a multiple of
-      the devices with at least two trajectories per device; the last chunk is
-      padded, so every chunk reuses one compilation. See `key` for what it may
+    - `chunk_size`: trajectories per compiled call (default: 4096, 16384 on the
+      linear path and 64 for `"batched"` on CPU, measured faster there, or the
+      smallest power of two that holds `n` when `n` is smaller), rounded up to a
+      multiple of the devices with at least two trajectories per device; the last
+      chunk is padded, so every chunk reuses one compilation, and so does every
+      later run with as many trajectories or more. See `key` for what it may
       change.
     - `checkpoint`: a folder; each finished chunk is written there atomically, and a
       run restarted with the same arguments resumes from the finished chunks with
@@ -245,8 +247,8 @@ def montecarlo(
             )
             bar.set_description(f"montecarlo ({problem.method})")
             if explicit is None:
-                w_key = jnp.asarray(jax.random.fold_in(key_data, 0))
-                w_all = np.asarray(sample_w(W, w_key, n, w_shape, w_live))
+                # Trajectory i's w(0) from fold_in(fold_in(key, 0), i).
+                w_all = sample_w(W, key_data, n, w_shape, w_live, salt=0)
             else:
                 w_all = explicit
             step = _step_summary(problem)
@@ -294,8 +296,10 @@ def _problem(
     else:  # one SDE (or mismatched ODE) per trajectory: see `_perturbation`
         method = "sde" if perturbation.noise is not None else "vmap"
     if chunk_size is None:
+        # A size that does not depend on `n` (once `n` reaches it), so that runs of
+        # any length share one compiled chunk; the last chunk is padded.
         largest = _default_chunk(method)
-        chunk_size = -(-n // -(-n // largest))  # equal chunks of at most `largest`
+        chunk_size = min(largest, 1 << max(0, int(n - 1).bit_length()))
     # A whole number of trajectories per device, and at least two: XLA compiles a batch
     # of one to a different program, whose roundoff differs in the last digits.
     chunk_size = max(2, -(-chunk_size // num_devices)) * num_devices
@@ -309,9 +313,11 @@ def _problem(
     problem = Problem(
         game=game,
         agents=agents,
-        graph=graphs if mode in ("fixed", "stacked") else None,
+        graph=with_canonical_edges(graphs) if mode in ("fixed", "stacked") else None,
         graph_mode=mode,
-        edge_probability=graphs.edge_probability if mode == "random" else 0.0,
+        edge_probability=check.to_device(
+            graphs.edge_probability if mode == "random" else 0.0, dtype
+        ),
         graph_key=None if graph_key is None else jnp.asarray(graph_key),
         param_batch=param_batch,
         template=template,

@@ -71,7 +71,8 @@ from ._closed_loop import (
 from ._custom_types import Array
 from ._mismatch import model_plant, Plant, plant_initial_state, resolve_plant
 from ._noise import check_noise, diffusion_matrix, Noise, noise_size, top_injection
-from ._solution import outcome_code
+from ._program import program
+from ._solution import outcome_code, solution_to_plain
 
 
 STEP_SAFETY = 0.2
@@ -309,7 +310,7 @@ def solve(
     return sol, sol.ys[0], final, step_dt
 
 
-@eqx.filter_jit
+@program("nejax.simulate.perturbed")
 def simulate_solve(
     loop: ClosedLoop,
     start,
@@ -320,6 +321,7 @@ def simulate_solve(
     dt0,
     rtol,
     atol,
+    divergence_bound,
     *,
     solver,
     max_steps,
@@ -327,12 +329,12 @@ def simulate_solve(
     throw,
     relative,
     check_span,
-    divergence_bound,
 ):
     """`nejax._simulate._solve` for a perturbed run: `start` is `(y0, perturbation,
-    plant initial state)`. Returns the `Solution` (its `disturbance` and `exosystem`
-    are the plant's, its `stats` hold the fixed step `"dt"`, NaN when adaptive) and
-    whether the costs are finite at the initial actions."""
+    plant initial state)`. Returns the `Solution` as a dict (`solution_to_plain`; its
+    `disturbance` and `exosystem` are the plant's, its `stats` hold the fixed step
+    `"dt"`, NaN when adaptive) and whether the costs are finite at the initial
+    actions."""
     from ._progress import announce_compilation
     from ._simulate import solution_from_states  # the package's one Solution builder
 
@@ -371,7 +373,7 @@ def simulate_solve(
     d = jax.vmap(lambda t: plant.disturbance(game, t, w_plant))(times)
     d = game.to_profile(game.padded_to_flat(d))
     solution = eqx.tree_at(lambda s: (s.exosystem, s.disturbance), solution, (w, d))
-    return solution, x0_ok
+    return solution_to_plain(solution), x0_ok
 
 
 # ----------------------------------------------------------------------------------

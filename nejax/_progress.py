@@ -105,18 +105,18 @@ def announce_compilation(what: Optional[str] = None) -> None:
 
 
 def compile_in_background(function, *args, **kwargs) -> threading.Thread:
-    """Start compiling the `eqx.filter_jit` `function` for these arguments in a thread
-    (`function.lower(*args, **kwargs).compile()`), so that a later call with arguments
-    of the same structure finds it compiled. XLA releases the GIL while it compiles,
-    so other work (another compilation, a solve) overlaps with it. Any error is left
-    for the later call to raise. Returns the thread (`join()` it before the call, so
-    that the call does not compile a second copy)."""
+    """Start building the `nejax._program.Program` `function` for these arguments in
+    a thread (`function.compile(*args, **kwargs)`), so that a later call with
+    arguments of the same structure finds it compiled. XLA releases the GIL while it
+    compiles, so other work (another compilation, a solve) overlaps with it. Any
+    error is left for the later call to raise. Returns the thread (`join()` it before
+    the call, or let the call wait for it)."""
     active = list(_ACTIVE)
 
     def work():
         _ACTIVE.extend(w for w in active if w not in _ACTIVE)
         try:
-            function.lower(*args, **kwargs).compile()
+            function.compile(*args, **kwargs)
         except Exception:  # noqa: BLE001 - the call in the caller's thread reports it
             pass
 
@@ -144,11 +144,34 @@ class _NoBar:
         print(text, file=sys.stderr, flush=True)
 
 
+def in_notebook() -> bool:
+    """Whether this process runs a Jupyter kernel (IPython's `ZMQInteractiveShell`)."""
+    shell = sys.modules.get("IPython")
+    if shell is None:
+        return False
+    try:
+        ip = shell.get_ipython()
+    except AttributeError:
+        return False
+    return ip is not None and type(ip).__name__ == "ZMQInteractiveShell"
+
+
+def _widgets_available() -> bool:
+    try:
+        import ipywidgets  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def progress_bar(*, total: int, desc: str, enabled: bool, **kwargs):
-    """A tqdm bar, or a silent stand-in when `enabled` is false (tqdm is then not even
-    imported: in a notebook its import alone prints a warning without ipywidgets)."""
+    """A tqdm bar, or a silent stand-in when `enabled` is false. In a notebook: tqdm's
+    widget when ipywidgets is installed, else a plain text bar (not `tqdm.auto`,
+    which warns without ipywidgets); in a terminal, the text bar on stderr."""
     if not enabled:
         return _NoBar()
-    from tqdm.auto import tqdm
-
+    if in_notebook() and _widgets_available():
+        from tqdm.notebook import tqdm
+    else:
+        from tqdm.std import tqdm
     return tqdm(total=total, desc=desc, **kwargs)

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._custom_types import Array, ArrayLike, RealScalarLike
+from ._program import program
 from ._validate import finite_array, is_traced, real
 
 
@@ -163,8 +164,46 @@ class RandomGraphs(eqx.Module):
             )
 
 
-@eqx.filter_jit
-def sample_w(W, key, num: int, shape: tuple[int, ...], live=None) -> Array:
+SAMPLE_BLOCK = 256
+"""Samples drawn per call of the compiled sampler: any number of samples reuses it."""
+
+
+def _one_sample(W, key, salt, i, shape, live):
+    if salt is not None:
+        for k in range(salt.shape[0]):
+            key = jax.random.fold_in(key, salt[k])
+    return W.sample(jax.random.fold_in(key, i), 1, shape, live)[0]
+
+
+@program("nejax.sample_w")
+def _sample_block(W, key, salt, start, live, *, shape: tuple[int, ...]) -> Array:
+    index = start + jnp.arange(SAMPLE_BLOCK)
+    return jax.vmap(lambda i: _one_sample(W, key, salt, i, shape, live))(index)
+
+
+def sample_w(
+    W, key, num: int, shape: tuple[int, ...], live=None, *, salt=None
+) -> np.ndarray:
     """`num` samples of `W` (a `Box` or a `Ball`) of shape `shape`, uniform over the
-    `live` entries (all when `None`), in one compiled call."""
-    return W.sample(key, num, shape, live)
+    `live` entries (all when `None`): sample `i` is `W.sample(fold_in(key, i), 1,
+    shape, live)[0]` (with `key` first folded with each integer of `salt`, in order,
+    when given: `salt=(0, s)` is `fold_in(fold_in(key, 0), s)`), so it depends on
+    `key` and `i` only (not on `num`, nor on how the samples are split), and one
+    compiled sampler serves every `num` and every salt of the same length."""
+    if is_traced((W, key, live)):
+        salt = None if salt is None else jnp.asarray(salt, jnp.int32).reshape(-1)
+        return jax.vmap(lambda i: _one_sample(W, key, salt, i, shape, live))(
+            jnp.arange(num)
+        )
+    if jax.dtypes.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)  # the raw data: the same draws
+    key = np.asarray(key)
+    live = None if live is None else np.asarray(live, bool)
+    salt = None if salt is None else np.asarray(salt, np.int32).reshape(-1)
+    blocks = [
+        np.asarray(_sample_block(W, key, salt, np.int32(start), live, shape=tuple(shape)))
+        for start in range(0, num, SAMPLE_BLOCK)
+    ]
+    if not blocks:
+        return np.zeros((0,) + tuple(shape))
+    return np.concatenate(blocks)[:num]

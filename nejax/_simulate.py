@@ -21,8 +21,9 @@ from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._game import equilibrium_or_given, Game, nash_equilibrium
 from ._graph import Graph
 from ._noise import Noise
+from ._program import program
 from ._progress import announce_compilation, compile_in_background, Stopwatch
-from ._solution import outcome_code, Solution
+from ._solution import outcome_code, Solution, solution_from_plain, solution_to_plain
 from ._validate import is_traced
 
 
@@ -161,8 +162,10 @@ def simulate(
     if pert is not None:
         w_plant = y0.exosystem if w_plant is None else check.to_device(w_plant, dtype)
         solve, start = perturbed.simulate_solve, (y0, pert, w_plant)
-        if dt0 is not None:  # the fixed step is data: one compilation for every step
-            dt0 = check.to_device(dt0, dtype)
+    if dt0 is not None:  # the step is data: one compilation for every step
+        dt0 = check.to_device(dt0, dtype)
+    if divergence_bound is not None:
+        divergence_bound = check.to_device(divergence_bound, dtype)
     solve_args = (loop, start, t0, t1, ts)
     traced = is_traced((loop, start, t0, t1, ts, x_star, dt0))
     solve_options = dict(
@@ -174,7 +177,6 @@ def simulate(
         throw=throw and traced,
         relative=relative,
         check_span=span_traced,
-        divergence_bound=divergence_bound,
     )
     with Stopwatch("nejax.simulate", "the closed loop", enabled=progress) as watch:
         if x_star is None:
@@ -185,19 +187,25 @@ def simulate(
             if not traced:
                 dummy = check.to_device(np.zeros(game.profile_shape), dtype)
                 background = compile_in_background(
-                    solve, *solve_args, dummy, dt0, rtol, atol, **solve_options
+                    solve, *solve_args, dummy, dt0, rtol, atol, divergence_bound,
+                    **solve_options,
                 )
             x_star = nash_equilibrium(game, _initial_actions(game, y0))
             if background is not None:
                 background.join()
-            solution, _ = solve(*solve_args, x_star, dt0, rtol, atol, **solve_options)
+            fields, _ = solve(
+                *solve_args, x_star, dt0, rtol, atol, divergence_bound, **solve_options
+            )
         else:
-            solution, x0_ok = solve(*solve_args, x_star, dt0, rtol, atol, **solve_options)
+            fields, x0_ok = solve(
+                *solve_args, x_star, dt0, rtol, atol, divergence_bound, **solve_options
+            )
             if not traced and not bool(x0_ok):
                 raise ValueError(
                     "`x0`: the costs or their gradients are not finite at the initial "
                     "actions; start inside the cost's domain."
                 )
+        solution = solution_from_plain(fields)
         if progress:
             jax.block_until_ready(solution)
     if throw and not traced and not bool(solution.succeeded):
@@ -214,7 +222,7 @@ def _initial_actions(game: Game, y0: LoopState):
     return game.to_profile(game.padded_to_flat(y0.actions))
 
 
-@eqx.filter_jit
+@program("nejax.simulate")
 def _solve(
     loop: ClosedLoop,
     y0: LoopState,
@@ -225,6 +233,7 @@ def _solve(
     dt0,
     rtol,
     atol,
+    divergence_bound,
     *,
     solver,
     max_steps,
@@ -232,10 +241,9 @@ def _solve(
     throw,
     relative,
     check_span,
-    divergence_bound,
-) -> tuple[Solution, Array]:
-    """The solution, and whether the costs and their gradients are finite at the
-    initial actions."""
+) -> tuple[dict, Array]:
+    """The solution (`solution_to_plain`), and whether the costs and their gradients
+    are finite at the initial actions."""
     announce_compilation()
     if check_span:
         t1 = eqx.error_if(
@@ -274,7 +282,7 @@ def _solve(
     solution = solution_from_states(
         loop, sol.ts, sol.ys, x_star, sol.result, sol.stats, outcome=outcome
     )
-    return solution, x0_ok
+    return solution_to_plain(solution), x0_ok
 
 
 def solution_from_states(

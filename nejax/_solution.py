@@ -1,9 +1,11 @@
 """The result of a simulation."""
 
+import dataclasses
 from typing import Any, Optional
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -90,7 +92,11 @@ class Solution(eqx.Module):
     def succeeded(self) -> Array:
         """Whether diffrax's solve succeeded (`result == successful`), per element of a
         batch."""
-        return self.result == diffrax.RESULTS.successful
+        code = self.result._value
+        if isinstance(code, jax.core.Tracer):
+            return self.result == diffrax.RESULTS.successful
+        # On the host: numpy (an eager comparison would compile a kernel).
+        return np.asarray(code) == int(diffrax.RESULTS.successful._value)
 
     @property
     def status(self) -> Any:
@@ -113,3 +119,24 @@ class Solution(eqx.Module):
     def final_ne_error(self) -> Array:
         """$\\|x(t_1) - x^*\\|$, the last saved NE error."""
         return self.ne_error[..., -1]
+
+
+_RESULTS_TREE = jax.tree_util.tree_structure(diffrax.RESULTS.successful)
+
+
+def results_from_code(code) -> diffrax.RESULTS:
+    """The `diffrax.RESULTS` item of a code (an integer array, traced or not)."""
+    return jax.tree_util.tree_unflatten(_RESULTS_TREE, [code])
+
+
+def solution_to_plain(solution: Solution) -> dict:
+    """The fields of a `Solution` as a dict of arrays (`result` as its code): what a
+    compiled program returns (`nejax._program` stores plain containers only)."""
+    fields = {f.name: getattr(solution, f.name) for f in dataclasses.fields(solution)}
+    fields["result"] = solution.result._value
+    return fields
+
+
+def solution_from_plain(fields: dict) -> Solution:
+    """The inverse of `solution_to_plain`."""
+    return Solution(**dict(fields, result=results_from_code(fields["result"])))

@@ -29,6 +29,7 @@ from ._linear import (
     is_affine,
     propagate,
 )
+from ._program import program
 from ._progress import announce_compilation
 from ._sharding import shard_over_batch
 from ._solution import (
@@ -56,7 +57,7 @@ class Problem(eqx.Module):
     agents: Agents
     graph: Optional[Graph]
     graph_mode: str = eqx.field(static=True)  # none | fixed | stacked | random
-    edge_probability: float = eqx.field(static=True)
+    edge_probability: Array
     graph_key: Optional[Array]
     param_batch: Any  # None, or the game's params with a leading axis P
     template: LoopState  # the initial state with w(0) = 0
@@ -459,21 +460,20 @@ def compute_chunk(problem: Problem, idx, w, valid, maps):
     return per, per_chunk
 
 
-@eqx.filter_jit
+@program("nejax.montecarlo.chunk")
 def run_chunk(problem: Problem, idx, w, valid, maps):
     return compute_chunk(problem, idx, w, valid, maps)
 
 
-@eqx.filter_jit
+@program("nejax.montecarlo.linear_maps")
 def fixed_graph_linear_maps(problem: Problem):
     announce_compilation("the closed loop's matrix exponential (the linear path)")
     return _linear_maps(problem, loop_for(problem, jnp.zeros((), jnp.int32)))
 
 
-@eqx.filter_jit
-def _costs_finite_at_probes(game: Game, x_star, scale, key):
-    probes = x_star[None] + scale * jax.random.normal(key, (16,) + x_star.shape, x_star.dtype)
-    return jnp.all(jnp.isfinite(jax.vmap(lambda x: cost_values(game, x))(probes)))
+@program("nejax.costs_finite")
+def _costs_finite_at(game: Game, profiles):
+    return jnp.all(jnp.isfinite(jax.vmap(lambda x: cost_values(game, x))(profiles)))
 
 
 def has_domain(game: Game, x_star, template) -> bool:
@@ -483,8 +483,10 @@ def has_domain(game: Game, x_star, template) -> bool:
     (costly: every cost at every save time) domain check."""
     leaves = jax.tree_util.tree_leaves(template)
     scale = 3.0 * (1.0 + max(float(np.max(np.abs(np.asarray(v)), initial=0.0)) for v in leaves))
-    finite = _costs_finite_at_probes(game, x_star, scale, jax.random.PRNGKey(4321))
-    return not bool(finite)
+    x_star = np.asarray(x_star)
+    draws = np.random.default_rng(4321).standard_normal((16,) + x_star.shape)
+    probes = (x_star[None] + scale * draws).astype(x_star.dtype)
+    return not bool(_costs_finite_at(game, probes))
 
 
 def resolve_method(method, loop, template, solver, state_size, max_linear_size, fixed_step=False):
@@ -492,7 +494,7 @@ def resolve_method(method, loop, template, solver, state_size, max_linear_size, 
     resolves to the exact linear path, which has no step)."""
     implicit = isinstance(solver, diffrax.AbstractImplicitSolver)
     if method == "linear":
-        if not is_affine(loop, template, key=jax.random.PRNGKey(1234)):
+        if not is_affine(loop, template):
             raise ValueError(
                 "`method='linear'` needs an affine closed loop (a quadratic game), but "
                 "its Jacobian differs between two random states; use `method='auto'`."
@@ -500,6 +502,6 @@ def resolve_method(method, loop, template, solver, state_size, max_linear_size, 
         return "linear"
     if method != "auto":
         return method
-    if not fixed_step and state_size <= max_linear_size and is_affine(loop, template, key=jax.random.PRNGKey(1234)):
+    if not fixed_step and state_size <= max_linear_size and is_affine(loop, template):
         return "linear"
     return "vmap" if implicit else "batched"

@@ -69,7 +69,7 @@ from ._losses import (  # noqa: F401 (re-exported: `nejax._tune.LOSSES` etc.)
 from ._progress import progress_bar, Stopwatch
 from ._sets import Ball, Box, live_entries
 from ._solution import Solution
-from ._tune_compiled import _loss_kind, _options
+from ._tune_compiled import _loss_kind, _options, forward_options, gradient_method
 from ._tune_data import _Batches, _draw, _draw_graphs, _is_sampler
 from ._tune_objectives import _ENGINES
 from ._worst_case import _check_shape
@@ -116,6 +116,10 @@ class TuneResult(eqx.Module):
       the returned gains and its loss (exact, or the simulated estimate);
       `worst_history`: the same loss at each of `validation_steps`.
     - `wall_time`: seconds spent in the optimisation loop (compilation included).
+    - `gradient`: how the training gradient was computed: `"forward"` (forward
+      sensitivities integrated with the closed loop), `"reverse"` (through diffrax,
+      with the adjoint given to `tune`) or `"exact"` (the exact loss, no
+      simulation); see `tune`'s `gradient`.
     """
 
     agents: Agents
@@ -142,6 +146,7 @@ class TuneResult(eqx.Module):
     worst_w0: Optional[Array] = None
     worst_value: Optional[Array] = None
     worst_history: Optional[np.ndarray] = None
+    gradient: str = eqx.field(static=True, default="reverse")
 
     @property
     def improvement(self) -> Array:
@@ -204,6 +209,7 @@ def tune(
     adjoint: Optional[diffrax.AbstractAdjoint] = None,
     x_star: Optional[ArrayLike] = None,
     divergence_bound: Optional[float] = None,
+    gradient: str = "auto",
     progress: bool = True,
 ) -> TuneResult:
     """Tune the observer gains $K_i$ and prediction gains by gradient descent on a
@@ -306,6 +312,15 @@ def tune(
       diffrax's initial-step guess otherwise probes a point far outside the domain,
       and although that trial step is discarded, its NaN reaches the gradient through
       a zero cotangent (0 * NaN).
+    - `gradient`: how the simulated loss is differentiated: `"forward"` (forward
+      sensitivities integrated with the closed loop, `nejax._tune_forward`: one
+      solve of size $(1 + P)d$ for $P$ parameters, far cheaper to compile),
+      `"reverse"` (through diffrax with `adjoint`, the exact gradient of the
+      discretised solve, for any loss) or `"auto"` (default): forward for a
+      built-in loss, no `adjoint` given and at most
+      `nejax._tune_compiled.FORWARD_MAX_PARAMETERS` parameters, else reverse.
+      `TuneResult.gradient` says which ran. Objective `"worst"` simulated always
+      runs in reverse (it needs the gradient in $w(0)$ too).
     - `progress`: show a progress bar and say which loss is used.
 
     **Returns:** a `TuneResult` holding the best validated iterate; its `loss_kind`
@@ -342,7 +357,7 @@ def _check_arguments(
     batch_size, resample, validation, validation_size, validate_every, tune_observer,
     tune_prediction, margin, max_enumeration, num_starts, inner_steps, inner_warmup,
     inner_optimizer, x0, v0, xi0, estimates0, num_saves, solver, rtol, atol, dt0,
-    max_steps, adjoint, x_star, divergence_bound, progress,
+    max_steps, adjoint, x_star, divergence_bound, gradient, progress,
 ) -> dict:
     """Every structural check of `tune`'s arguments (nothing is compiled): the
     normalised settings."""
@@ -402,6 +417,8 @@ def _check_arguments(
         inner_warmup=check.integer("inner_warmup", inner_warmup, minimum=0),
         inner_optimizer=inner_optimizer,
         progress=check.boolean("progress", progress),
+        gradient=check.choice("gradient", gradient, ("auto", "forward", "reverse")),
+        adjoint_given=adjoint is not None,
         initial=dict(x0=x0, v0=v0, xi0=xi0, estimates0=estimates0),
         options=_options(
             t1, x0, v0, xi0, estimates0, num_saves, solver, rtol, atol, dt0,
@@ -430,7 +447,7 @@ def _default_inner_optimizer() -> optax.GradientTransformation:
 def _describe(kind: str, settings: dict) -> str:
     objective, loss = settings["objective"], settings["loss"]
     name = repr(loss) if isinstance(loss, str) else "a callable loss"
-    t1 = settings["options"]["t1"]
+    t1 = float(settings["options"]["t1"])
     if kind == "exact":
         how = (
             f"the exact {name} on [0, {t1:g}] (quadratic game: a Lyapunov solve per "
@@ -472,21 +489,28 @@ class _Problem:
         )
         self.options = options
         self.loss_fn = settings["loss_fn"]
-        self.key_train, self.key_val = jax.random.split(key)
-        # Held-out data, drawn once with a key the training draws never use.
+        num_parameters = sum(int(np.size(x)) for x in jax.tree_util.tree_leaves(self.params0))
+        self.gradient = gradient_method(
+            settings["gradient"], self.loss_fn, settings["adjoint_given"], num_parameters
+        )
+        self.forward_options = forward_options(options, self.loss_fn)
+        # The training draws fold the salt 0 into `key`, the held-out ones 1, the
+        # candidates of a simulated worst case 2 (`nejax._tune_data.derive_key`).
+        self.key = check.prng_key("key", key)
         self.w_val = _draw(
             W if validation is None else validation,
-            self.key_val,
+            self.key,
+            (1,),
             settings["validation_size"],
             "W" if validation is None else "validation",
             self.shape,
             self.live,
         )
-        self.g_val = _draw_graphs(graphs, jax.random.fold_in(self.key_val, 1), n_a)
+        self.g_val = _draw_graphs(graphs, self.key, n_a, (1, 1))
         self.batches = _Batches(
             W,
             graphs,
-            self.key_train,
+            self.key,
             settings["batch_size"],
             settings["resample"],
             self.shape,
@@ -508,8 +532,9 @@ class _Problem:
 
 
 def _update_function(optimizer):
-    @eqx.filter_jit
-    @eqx.debug.assert_max_traces(max_traces=1)
+    # Run eagerly, op by op: each operation compiles once per shape, whatever the
+    # optimiser's hyper-parameters (a jitted update would hold the learning rate as
+    # a constant, and compile again for every other one).
     def update(params, opt_state, value, grads):
         leaves = jax.tree_util.tree_leaves(grads)
         finite = jnp.isfinite(value) & jnp.all(
@@ -537,7 +562,7 @@ def _optimise(engine, params0, settings: dict, bar) -> _Run:
     """Validate, then `steps` optimiser steps, validating every `validate_every`."""
     steps, every = settings["steps"], settings["validate_every"]
     update = _update_function(settings["optimizer"])
-    traces = eqx.debug.get_num_traces(engine.traced)
+    traces = engine.program.stats.traces
     checked = [(0, engine.validate(params0), params0)]
     params, opt_state = params0, settings["optimizer"].init(params0)
     history, failures, skipped = [], [], []
@@ -552,7 +577,7 @@ def _optimise(engine, params0, settings: dict, bar) -> _Run:
         bar.set_postfix(loss=f"{float(value):.4g}", failed=int(failed), refresh=False)
         bar.update(1)
     # Every call above has the same structure: the loss compiled at most once.
-    assert eqx.debug.get_num_traces(engine.traced) - traces <= 1
+    assert engine.program.stats.traces - traces <= 1
     return _Run(history, failures, skipped, checked)
 
 
@@ -592,7 +617,8 @@ def _result(problem: _Problem, engine, run: _Run, settings: dict, wall: float):
                 else ""
             )
         )
-    as_array = lambda xs, dtype: jnp.asarray(  # noqa: E731
+    # `device_put` of host arrays: `jnp.asarray` would compile a kernel per length.
+    as_array = lambda xs, dtype: check.to_device(  # noqa: E731
         np.asarray([np.asarray(x) for x in xs], dtype=dtype).reshape(len(xs))
     )
     worst = settings["objective"] == "worst"
@@ -607,8 +633,8 @@ def _result(problem: _Problem, engine, run: _Run, settings: dict, wall: float):
         loss_history=as_array(run.history, float),
         failures=as_array(run.failures, np.int64),
         skipped=as_array(run.skipped, bool),
-        validation_before=jnp.asarray(first.score),
-        validation_after=jnp.asarray(best_check.score),
+        validation_before=check.to_device(first.score),
+        validation_after=check.to_device(best_check.score),
         validation_failures_before=first.failed,
         validation_failures_after=best_check.failed,
         best_step=best_step,
@@ -617,11 +643,12 @@ def _result(problem: _Problem, engine, run: _Run, settings: dict, wall: float):
         wall_time=wall,
         objective=settings["objective"],
         loss_kind=engine.kind,
+        gradient=engine.gradient,
         validation_statistic=engine.statistic,
         exact_gap=gaps if engine.kind == "exact" else None,
         inner=engine.inner,
         inner_exact=inner_exact,
         worst_w0=best_check.worst_w0 if worst else None,
-        worst_value=jnp.asarray(best_check.worst) if worst else None,
+        worst_value=check.to_device(best_check.worst) if worst else None,
         worst_history=np.asarray([c.worst for _, c, _ in checked]) if worst else None,
     )

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _validate as check
-from ._agent import Agents
+from ._agent import Agents, structural_internal_model
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike
 from ._exact import (
@@ -31,6 +31,7 @@ from ._gains import agents_from_gains, GainParameters
 from ._game import equilibrium_or_given, Game
 from ._graph import Graph
 from ._losses import loss_function
+from ._program import program
 from ._progress import announce_compilation
 from ._simulate import simulate
 from ._solution import Solution
@@ -103,24 +104,34 @@ def _objective(params, agents, game, w0s, weights, graph_batch, loss_fn, options
     )
 
 
-@eqx.debug.assert_max_traces(max_traces=None)  # counts traces; `tune` checks them
-def _loss_and_grad_traced(
-    params, agents, game, w0s, weights, graph_batch, loss_fn, options
-):
-    announce_compilation("the simulated loss and its gradient through the closed loop")
-    return eqx.filter_value_and_grad(_objective, has_aux=True)(
-        params, agents, game, w0s, weights, graph_batch, loss_fn, options
+def _params_dict(grads: GainParameters) -> dict:
+    """A `GainParameters`' arrays as a dict (what a compiled program returns)."""
+    return dict(observer=grads.observer, prediction=grads.prediction)
+
+
+def params_from_dict(arrays: dict, like: GainParameters) -> GainParameters:
+    """The inverse of `_params_dict`, with `like`'s margin."""
+    return GainParameters(
+        observer=arrays["observer"], prediction=arrays["prediction"], margin=like.margin
     )
 
 
-# Module level, so that calls with the same game, agents structure, batch shape and
+# A program, so that calls with the same game, agents structure, batch shape and
 # options share one compilation (validation chunks, repeated `tune` runs, tests).
 # Validation goes through it too: a wasted backward pass is far cheaper than a compile.
-_loss_and_grad = eqx.filter_jit(_loss_and_grad_traced)
+@program("nejax.tune.reverse")
+def _loss_and_grad(params, agents, game, w0s, weights, graph_batch, loss_fn, options):
+    """The reverse-mode counterpart of `nejax._tune_forward.forward_loss_and_grad`
+    (through diffrax with `options["adjoint"]`), for any loss."""
+    announce_compilation("the simulated loss and its gradient through the closed loop")
+    value, grads = eqx.filter_value_and_grad(_objective, has_aux=True)(
+        params, agents, game, w0s, weights, graph_batch, loss_fn, options
+    )
+    return value, _params_dict(grads)
 
 
-@eqx.debug.assert_max_traces(max_traces=None)
-def _element_grads_traced(params, agents, game, w0s, graph_batch, loss_fn, options):
+@program("nejax.tune.element_gradients")
+def _element_grads(params, agents, game, w0s, graph_batch, loss_fn, options):
     """Per element of `w0s`: `((loss, ok), (gradient in params, gradient in w0))`,
     the loss NaN where the solve failed (one reverse pass gives both gradients)."""
     announce_compilation(
@@ -134,13 +145,11 @@ def _element_grads_traced(params, agents, game, w0s, graph_batch, loss_fn, optio
         return jnp.where(ok, value, jnp.nan), ok
 
     grad = jax.value_and_grad(one, argnums=(0, 1), has_aux=True)
-    return jax.vmap(grad, in_axes=(None, 0))(params, w0s)
+    (values, ok), (g_params, g_w) = jax.vmap(grad, in_axes=(None, 0))(params, w0s)
+    return (values, ok), (_params_dict(g_params), g_w)
 
 
-_element_grads = eqx.filter_jit(_element_grads_traced)
-
-
-@eqx.filter_jit
+@program("nejax.tune.inner_update")
 def _inner_update(u, state, values, grads_w, W, live, optimizer):
     """The ascent step of the candidates, in the unit coordinates of `W`."""
     to_w, project, _ = _unit_map(W, np.asarray(live))
@@ -148,7 +157,7 @@ def _inner_update(u, state, values, grads_w, W, live, optimizer):
     return ascent_update(u, state, values, grads_u, project, optimizer)
 
 
-@eqx.filter_jit
+@program("nejax.tune.simulated_values")
 def _simulated_values(agents, game, w0s, graph_batch, loss_fn, options):
     """`(loss, ok)` per element of `w0s`, by simulation, no gradient (validation of
     the exact path)."""
@@ -169,8 +178,8 @@ def _exact_quad(agents, game, graph_batch, initial, horizon, itse) -> QuadraticL
     return _combined(jax.vmap(one)(graph_batch))
 
 
-@eqx.debug.assert_max_traces(max_traces=None)
-def _exact_loss_and_grad_traced(
+@program("nejax.tune.exact")
+def _exact_loss_and_grad(
     params, agents, game, graph_batch, initial, horizon, itse, objective, W, w0s,
     plan, key,
 ):
@@ -199,10 +208,7 @@ def _exact_loss_and_grad_traced(
     return eqx.filter_value_and_grad(value, has_aux=True)(params)
 
 
-_exact_loss_and_grad = eqx.filter_jit(_exact_loss_and_grad_traced)
-
-
-@eqx.filter_jit
+@program("nejax.tune.quadratic_values")
 def _quadratic_values(quad: QuadraticLoss, w0s: Array) -> Array:
     return jax.vmap(lambda w: _value(quad, w))(w0s)
 
@@ -230,6 +236,7 @@ def tuning_loss_and_grad(
     adjoint: Optional[diffrax.AbstractAdjoint] = None,
     x_star: Optional[ArrayLike] = None,
     divergence_bound: Optional[float] = None,
+    gradient: str = "auto",
 ) -> tuple[tuple[Array, Array], GainParameters]:
     """The batch loss `tune(objective="mean")` minimises and its gradient in `params`.
 
@@ -241,8 +248,8 @@ def tuning_loss_and_grad(
     - `method`: `"simulated"` (default): the mean simulated loss, through diffrax;
       `"exact"`: the mean exact loss at the same `w0s` (a quadratic game and `loss`
       `"ise"` or `"itse"`), as `tune` uses for quadratic games.
-    - `t1`, `graphs`, `loss` and the solver options: as in `tune` (`graphs` a `Graph`
-      or a `Graph.stack` batch).
+    - `t1`, `graphs`, `loss`, `gradient` and the solver options: as in `tune`
+      (`graphs` a `Graph` or a `Graph.stack` batch).
 
     **Returns:** `((mean loss over the successful elements, number of failed
     elements), gradient)`. It is the compiled function `tune` runs at each step, so a
@@ -263,23 +270,29 @@ def tuning_loss_and_grad(
             game, agents, graphs is not None, x0, v0, xi0, estimates0
         )
         (value, (quad, _)), grads = _exact_loss_and_grad(
-            params, agents, game, graph_batch, initial, _horizon(t1),
+            params, structural_internal_model(agents), game, graph_batch, initial,
+            _horizon(t1),
             jnp.asarray(loss == "itse"), "mean", None, w0s, None, None,
         )
         return (value, (quad.status != CONVERGED).astype(jnp.int32)), grads
     graph_batch = _draw_graphs(graphs, None, n_a)
     options["x_star"] = equilibrium_or_given(game, x_star, jnp.result_type(float))
-    (value, (_, _, failed)), grads = _loss_and_grad(
-        params,
-        agents,
-        game,
-        w0s,
-        jnp.ones(w0s.shape[0], w0s.dtype),
-        graph_batch,
-        loss_function(loss),
-        options,
-    )
-    return (value, failed), grads
+    loss_fn = loss_function(loss)
+    gradient = check.choice("gradient", gradient, ("auto", "forward", "reverse"))
+    size = sum(int(np.size(x)) for x in jax.tree_util.tree_leaves(params))
+    weights = np.ones(w0s.shape[0], w0s.dtype)
+    if gradient_method(gradient, loss_fn, adjoint is not None, size) == "forward":
+        from ._tune_forward import forward_loss_and_grad
+
+        (value, (_, _, failed)), grads = forward_loss_and_grad(
+            params, agents, game, w0s, weights, graph_batch,
+            forward_options(options, loss_fn),
+        )
+    else:
+        (value, (_, _, failed)), grads = _loss_and_grad(
+            params, agents, game, w0s, weights, graph_batch, loss_fn, options
+        )
+    return (value, failed), params_from_dict(grads, params)
 
 
 def _options(
@@ -298,8 +311,9 @@ def _options(
     x_star,
     divergence_bound,
 ):
-    """`simulate`'s keywords, checked and normalised so that equal settings hash equal
-    under jit."""
+    """`simulate`'s keywords, checked and normalised: values (times, tolerances,
+    initial conditions, the bound) as arrays, so that another value reuses the
+    compiled programs; sizes, solver and adjoint as they are (structure)."""
     dtype = jnp.result_type(float)
     if isinstance(xi0, str) and xi0 != "zero_estimate":
         raise ValueError(
@@ -310,24 +324,60 @@ def _options(
     def array(name, x):
         if x is None or isinstance(x, str) or check.is_traced(x):
             return x
-        return jnp.asarray(check.finite_array(name, x), dtype)
+        return check.to_device(check.finite_array(name, x), dtype)
+
+    def value(x):
+        return None if x is None else check.to_device(x, dtype)
 
     return dict(
-        t1=check.positive("t1", t1),
+        t1=value(check.positive("t1", t1)),
         x0=array("x0", x0),
         v0=array("v0", v0),
         xi0=array("xi0", xi0),
         estimates0=array("estimates0", estimates0),
         num_saves=check.integer("num_saves", num_saves, minimum=2),
         solver=check.solver(solver) or diffrax.Tsit5(),
-        rtol=rtol,
-        atol=atol,
-        dt0=check.optional_positive("dt0", dt0),
+        rtol=value(rtol),
+        atol=value(atol),
+        dt0=value(check.optional_positive("dt0", dt0)),
         max_steps=check.integer("max_steps", max_steps, minimum=1),
         adjoint=check.adjoint(adjoint) or diffrax.RecursiveCheckpointAdjoint(),
         x_star=array("x_star", x_star),
-        divergence_bound=check.optional_positive("divergence_bound", divergence_bound),
+        divergence_bound=value(check.optional_positive("divergence_bound", divergence_bound)),
     )
+
+
+def forward_options(options: dict, loss_fn) -> dict:
+    """`_options` for `nejax._tune_forward.forward_loss_and_grad` (no adjoint; the
+    loss and the zero-estimate start spelled out)."""
+    out = {k: v for k, v in options.items() if k != "adjoint"}
+    zero = isinstance(out["xi0"], str)
+    out.update(loss_fn=loss_fn, zero_estimate=zero, xi0=None if zero else out["xi0"])
+    return out
+
+
+FORWARD_MAX_PARAMETERS = 64
+"""`tune` differentiates by forward sensitivities up to this many parameters."""
+
+
+def gradient_method(requested: str, loss_fn, adjoint_given: bool, num_parameters: int) -> str:
+    """`"forward"` or `"reverse"` for the simulated loss (see `tune`'s `gradient`)."""
+    from ._tune_forward import forward_applies
+
+    why_not = forward_applies(loss_fn, adjoint_given)
+    if requested == "forward":
+        if why_not is not None:
+            raise ValueError(
+                f"`gradient='forward'` needs a built-in loss ('ise', 'itse', 'itae', "
+                f"'terminal') and no `adjoint`, but {why_not}; use `gradient='reverse'` "
+                "or 'auto'."
+            )
+        return "forward"
+    if requested == "reverse":
+        return "reverse"
+    if why_not is None and num_parameters <= FORWARD_MAX_PARAMETERS:
+        return "forward"
+    return "reverse"
 
 
 def _loss_kind(game, agents, loss, objective: str, method: str) -> str:

@@ -15,15 +15,29 @@ from ._sets import Ball, Box, sample_w
 # Batches of w(0) and graphs.
 
 
-def _draw(source, key, size: Optional[int], name: str, shape: tuple, live=None) -> Array:
+def derive_key(key, salts) -> Array:
+    """`fold_in(... fold_in(key, salts[0]) ..., salts[-1])`, for a user's sampler or
+    graph family that takes a key (nejax's own draws fold the salts inside their
+    compiled sampler instead)."""
+    for salt in salts:
+        key = jax.random.fold_in(key, salt)
+    return key
+
+
+def _draw(
+    source, key, salts, size: Optional[int], name: str, shape: tuple, live=None
+) -> Array:
     """A `(B, N, q)` batch from an array, a `.sample(key, n[, shape])` object (e.g.
-    `nejax.Box`, drawn over the `live` entries) or a callable `key -> array`."""
+    `nejax.Box`, drawn over the `live` entries) or a callable `key -> array`, with
+    the key `derive_key(key, salts)`."""
     if isinstance(source, (Box, Ball)):
         if size is None:
             raise ValueError(f"`{name}` is a sampler: pass `batch_size`.")
-        # One compiled call (an eager `W.sample` compiles op by op, 1-3 s).
-        out = sample_w(source, key, size, shape, live)
-    elif callable(getattr(source, "sample", None)):
+        # One compiled sampler for every batch (an eager `W.sample` compiles op by op).
+        return sample_w(source, key, size, shape, live, salt=salts)
+    if callable(getattr(source, "sample", None)) or callable(source):
+        key = derive_key(key, salts)
+    if callable(getattr(source, "sample", None)):
         if size is None:
             raise ValueError(f"`{name}` is a sampler: pass `batch_size`.")
         try:
@@ -56,12 +70,13 @@ def _as_batch(graph: Graph) -> Graph:
     return jax.tree_util.tree_map(lambda x: x[None], graph)
 
 
-def _draw_graphs(graphs, key, n_agents: int) -> Optional[Graph]:
-    """A stacked batch of graphs (leading axis), or `None` for full information."""
+def _draw_graphs(graphs, key, n_agents: int, salts=()) -> Optional[Graph]:
+    """A stacked batch of graphs (leading axis), or `None` for full information; a
+    callable family is called with `derive_key(key, salts)`."""
     if graphs is None:
         return None
     if not isinstance(graphs, Graph) and callable(graphs):
-        graphs = graphs(key)
+        graphs = graphs(derive_key(key, salts))
     if not isinstance(graphs, Graph):
         raise ValueError(
             "`graphs` must be None, a `nejax.Graph` (one graph or a `Graph.stack` "
@@ -74,8 +89,9 @@ def _draw_graphs(graphs, key, n_agents: int) -> Optional[Graph]:
 
 
 class _Batches:
-    """The training draws of step `s`: `(w0s, graphs)`, fixed or redrawn with
-    `fold_in(key, s)` (w(0)) and `fold_in(fold_in(key, s), 1)` (graphs)."""
+    """The training draws of step `s`: `(w0s, graphs)`, fixed (salts `(0,)`) or
+    redrawn with the salts `(0, s)` (w(0)) and `(0, s, 1)` (graphs) of `key` (see
+    `derive_key`)."""
 
     def __init__(self, W, graphs, key, batch_size, resample, shape, live, n_a, need_w):
         self.W, self.graphs, self.key = W, graphs, key
@@ -84,22 +100,21 @@ class _Batches:
         self.fresh_w = need_w and resample and _is_sampler(W)
         self.fresh_g = resample and callable(graphs) and not isinstance(graphs, Graph)
         self.fixed_w = (
-            _draw(W, key, batch_size, "W", shape, live)
+            _draw(W, key, (0,), batch_size, "W", shape, live)
             if need_w and not self.fresh_w
             else None
         )
-        self.fixed_g = None if self.fresh_g else _draw_graphs(graphs, key, n_a)
+        self.fixed_g = None if self.fresh_g else _draw_graphs(graphs, key, n_a, (0,))
         self.first = self._draw(0)
 
     def _draw(self, s: int):
-        k = jax.random.fold_in(self.key, s)
         w0s = (
-            _draw(self.W, k, self.batch_size, "W", self.shape, self.live)
+            _draw(self.W, self.key, (0, s), self.batch_size, "W", self.shape, self.live)
             if self.fresh_w
             else self.fixed_w
         )
         if self.fresh_g:
-            g = _draw_graphs(self.graphs, jax.random.fold_in(k, 1), self.n_a)
+            g = _draw_graphs(self.graphs, self.key, self.n_a, (0, s, 1))
         else:
             g = self.fixed_g
         return w0s, g

@@ -8,21 +8,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._agent import structural_internal_model
 from ._custom_types import Array
 from ._exact import _horizon, CONVERGED, initial_conditions
 from ._gains import agents_from_gains
 from ._sets import Ball, sample_w
 from ._tune_compiled import (
     _element_grads,
-    _element_grads_traced,
     _exact_loss_and_grad,
-    _exact_loss_and_grad_traced,
     _inner_update,
     _loss_and_grad,
-    _loss_and_grad_traced,
     _quadratic_values,
     _simulated_values,
+    params_from_dict,
 )
+from ._tune_data import derive_key
+from ._tune_forward import forward_loss_and_grad
 from ._worst_case import _unit_map, maximiser_plan
 
 
@@ -53,22 +54,32 @@ def _score(values: np.ndarray, ok: np.ndarray, statistic: str) -> float:
 
 
 class _SimulatedMean:
-    """The mean simulated loss over a training batch (the original `tune`)."""
+    """The mean simulated loss over a training batch, its gradient by forward
+    sensitivities or through diffrax in reverse (`_Problem.gradient`)."""
 
     kind, inner, statistic = "simulated", None, "mean"
-    traced = _loss_and_grad_traced
 
     def __init__(self, problem: "_Problem", settings: dict):
         self.p = problem
         self.w_first, self.g_first = problem.batches.first
         self.size = self.w_first.shape[0]
-        self.ones = jnp.ones(self.size, self.w_first.dtype)
+        self.ones = np.ones(self.size, self.w_first.dtype)
+        self.gradient = problem.gradient
+        self.program = (
+            forward_loss_and_grad if self.gradient == "forward" else _loss_and_grad
+        )
 
     def _loss_and_grad(self, params, w0s, weights, g):
         p = self.p
-        return _loss_and_grad(
-            params, p.agents, p.game, w0s, weights, g, p.loss_fn, p.options
-        )
+        if self.gradient == "forward":
+            value, grads = forward_loss_and_grad(
+                params, p.agents, p.game, w0s, weights, g, p.forward_options
+            )
+        else:
+            value, grads = _loss_and_grad(
+                params, p.agents, p.game, w0s, weights, g, p.loss_fn, p.options
+            )
+        return value, params_from_dict(grads, params)
 
     def step(self, params, s):
         w0s, g = self.p.batches(s)
@@ -80,14 +91,15 @@ class _SimulatedMean:
         total, count, failed = 0.0, 0.0, 0
         for lo in range(0, w_val.shape[0], size):
             chunk = w_val[lo : lo + size]
-            weights = jnp.zeros(size, chunk.dtype).at[: chunk.shape[0]].set(1.0)
-            pad = jnp.broadcast_to(chunk[:1], (size - chunk.shape[0],) + chunk.shape[1:])
+            weights = np.zeros(size, chunk.dtype)
+            weights[: chunk.shape[0]] = 1.0
+            pad = np.broadcast_to(chunk[:1], (size - chunk.shape[0],) + chunk.shape[1:])
             (_, (t, c, f)), _ = self._loss_and_grad(
-                params, jnp.concatenate([chunk, pad]), weights, self.p.g_val
+                params, np.concatenate([chunk, pad]), weights, self.p.g_val
             )
-            total, count, failed = total + t, count + c, failed + f
-        mean = jnp.where(count > 0, total / jnp.maximum(count, 1.0), jnp.nan)
-        return _Check(float(mean), jnp.asarray(failed))
+            total, count, failed = total + float(t), count + float(c), failed + int(f)
+        mean = total / count if count > 0 else float("nan")
+        return _Check(float(mean), np.asarray(failed))
 
 
 class _SimulatedWorst:
@@ -95,7 +107,8 @@ class _SimulatedWorst:
     descend at the worst candidate."""
 
     kind, inner, statistic = "simulated", "projected_ascent", "max"
-    traced = _element_grads_traced
+    gradient = "reverse"
+    program = _element_grads
 
     def __init__(self, problem: "_Problem", settings: dict):
         p = self.p = problem
@@ -107,7 +120,7 @@ class _SimulatedWorst:
         self.to_w = jax.vmap(to_w)
         # The centre and random boundary points (vertices of a Box), where the maximum
         # of a convex loss lies.
-        draws = sample_w(p.W, p.key_train, self.num_starts - 1, p.shape, p.live)
+        draws = sample_w(p.W, p.key, self.num_starts - 1, p.shape, p.live, salt=(2,))
         u = jax.vmap(to_u)(draws)
         if isinstance(p.W, Ball):
             norms = jnp.sqrt(jnp.sum(u**2, axis=(1, 2), keepdims=True))
@@ -131,7 +144,10 @@ class _SimulatedWorst:
 
     def _evaluate(self, params, w0s, g):
         p = self.p
-        return _element_grads(params, p.agents, p.game, w0s, g, p.loss_fn, p.options)
+        (values, ok), (g_params, g_w) = _element_grads(
+            params, p.agents, p.game, w0s, g, p.loss_fn, p.options
+        )
+        return (values, ok), (params_from_dict(g_params, params), g_w)
 
     def step(self, params, s):
         _, g = self.p.batches(s)
@@ -172,7 +188,8 @@ class _Exact:
     validation simulates."""
 
     kind = "exact"
-    traced = _exact_loss_and_grad_traced
+    gradient = "exact"
+    program = _exact_loss_and_grad
 
     def __init__(self, problem: "_Problem", settings: dict):
         p = self.p = problem
@@ -196,7 +213,7 @@ class _Exact:
         p = self.p
         return _exact_loss_and_grad(
             params,
-            p.agents,
+            structural_internal_model(p.agents),
             p.game,
             g,
             self.initial,
@@ -208,7 +225,7 @@ class _Exact:
             self.plan,
             # The random starts of a vertex search (unused otherwise: no key then, so
             # that `tuning_loss_and_grad` shares this compilation).
-            jax.random.fold_in(p.key_train, s) if self.objective == "worst" else None,
+            derive_key(p.key, (0, s)) if self.objective == "worst" else None,
         )
 
     def step(self, params, s):

@@ -100,8 +100,10 @@ def positive(name: str, value: Any) -> float:
 
 
 def optional_positive(name: str, value: Any) -> Optional[float]:
-    """`None`, or a finite number `> 0`."""
-    return None if value is None else positive(name, value)
+    """`None`, or a finite number `> 0` (a traced value passes through)."""
+    if value is None or is_traced(value):
+        return value
+    return positive(name, value)
 
 
 def boolean(name: str, value: Any) -> bool:
@@ -120,7 +122,10 @@ def choice(name: str, value: Any, choices: tuple) -> Any:
 
 
 def tolerances(rtol: Any, atol: Any) -> tuple[float, float]:
-    """Step-size controller tolerances: finite, non-negative, not both zero."""
+    """Step-size controller tolerances: finite, non-negative, not both zero (traced
+    values, inside a compiled program, pass through: they were checked before)."""
+    if is_traced(rtol) or is_traced(atol):
+        return rtol, atol
     rtol = real("rtol", rtol, minimum=0.0)
     atol = real("atol", atol, minimum=0.0)
     if rtol == 0 and atol == 0:

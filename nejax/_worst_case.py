@@ -49,7 +49,7 @@ import numpy as np
 import optax
 
 from . import _validate as check
-from ._agent import Agents
+from ._agent import Agents, structural_internal_model
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, Float, RealScalarLike
 from ._exact import (
@@ -72,6 +72,7 @@ from ._exact import (
 from ._game import equilibrium_or_given, Game
 from ._graph import check_graphs, Graph
 from ._losses import loss_function
+from ._program import Program, program
 from ._sets import Ball, Box, live_entries, sample_w
 from ._simulate import simulate
 from ._solution import Solution
@@ -304,12 +305,13 @@ def _combined(batch: QuadraticLoss) -> QuadraticLoss:
 def _mean_quadratic_loss(game, agents, graphs, initial, horizon, itse):
     """The exact loss, averaged over a `Graph.stack` batch (one graph: the same
     compiled function as `nejax.exact_loss`)."""
+    agents = structural_internal_model(agents)
     if graphs is None or graphs.adjacency.ndim == 2:
         return _exact_loss(game, agents, graphs, initial, horizon, itse)
     return _batched_quadratic_loss(game, agents, graphs, initial, horizon, itse)
 
 
-@eqx.filter_jit
+@program("nejax.worst_case.batched_quadratic_loss")
 def _batched_quadratic_loss(game, agents, graphs, initial, horizon, itse):
     def one(graph):
         return quadratic_loss(game, agents, graph, loss=itse, t1=horizon, **initial)
@@ -424,10 +426,10 @@ def quadratic_maximiser(
     return w, _value(quad, w)
 
 
-_quadratic_maximiser_jit = eqx.filter_jit(quadratic_maximiser)
+_quadratic_maximiser_jit = Program(quadratic_maximiser, "nejax.worst_case.quadratic_maximiser")
 
 
-@eqx.filter_jit
+@program("nejax.worst_case.box_bound")
 def _box_bound(quad: QuadraticLoss, W: Box, plan: MaximiserPlan) -> Array:
     """An upper bound on the maximum over a Box (this module's docstring)."""
     B, b, _, mid = _box_form(quad, W, plan)
@@ -516,7 +518,7 @@ def _objective(u, game, agents, W, live, graph_batch, loss_fn, options):
     return jnp.mean(jax.vmap(one)(graph_batch))
 
 
-@eqx.filter_jit
+@program("nejax.worst_case.ascent_step")
 def _ascent_step(
     u, state, game, agents, W, live, graph_batch, loss_fn, options, optimizer
 ):

@@ -89,9 +89,12 @@ def test_broadcast():
 
 def test_pytree_jit_grad():
     agents = nx.Agents(order=3, coefficients=[1.5, 0.5], disturbance=constant(1))
-    # Arrays are leaves: traced under jit and differentiated by filter_grad.
+    # Arrays are leaves: traced under jit and differentiated by filter_grad. The
+    # internal-model flag is a boolean leaf (data, so gradient play shares the
+    # program of the internal-model loop), never differentiated.
     leaves = jax.tree_util.tree_leaves(agents)
-    assert len(leaves) == 4
+    assert len(leaves) == 5
+    assert [leaf.dtype for leaf in leaves].count(np.dtype(bool)) == 1
 
     @eqx.filter_jit
     def f(a):

@@ -173,10 +173,10 @@ def test_game_parameters_are_data_sweep_vmap_and_grad():
     from nejax import _game
 
     games = [_monotone_game(seed, kappa=1.0, scale=0.5) for seed in (0, 1, 2)]
-    before = _game._newton._cached._cache_size()
+    before = _game._newton.num_compiled
     for game, x_star in games:
         np.testing.assert_allclose(np.asarray(game.nash_equilibrium())[:, 0], x_star, atol=1e-10)
-    assert _game._newton._cached._cache_size() - before <= 1
+    assert _game._newton.num_compiled - before <= 1
     # vmap over parameters, inside jit (Newton, then the trust region).
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[g.params for g, _ in games])
 
