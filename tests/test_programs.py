@@ -8,6 +8,7 @@ import sys
 import textwrap
 
 import diffrax
+from helpers import COMPILES
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,8 +17,6 @@ import pytest
 
 import nejax as nx
 from nejax import _program
-
-from helpers import COMPILES
 
 
 N = 3
