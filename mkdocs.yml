@@ -8,6 +8,8 @@ strict: true
 
 theme:
   name: material
+  # The system's fonts: the theme's default (Roboto) would be fetched from a CDN.
+  font: false
   features:
     - navigation.sections
     - navigation.top
@@ -38,12 +40,17 @@ validation:
 
 # The notebooks live in `notebooks/` (the test suite executes them there): one hook adds
 # them to the site as pages, which mkdocs-jupyter renders with their stored outputs
-# (`execute: false`). The other writes the `nejax --help` texts into cli.md.
+# (`execute: false`). Another writes the `nejax --help` texts into cli.md. The last
+# typesets every formula with KaTeX at build time (`docs/katex/`): the site loads
+# nothing from the network and runs no script for its maths.
 hooks:
   - docs/_hooks/notebooks.py
   - docs/_hooks/cli_help.py
+  - docs/_hooks/maths.py
 exclude_docs: |
   _hooks/
+  _snippets/
+  /katex/katex.min.js
 watch:
   - nejax
   - notebooks
@@ -56,8 +63,11 @@ markdown_extensions:
   - tables
   - toc:
       permalink: true
+  # `$...$` is maths even when it ends in a space (`$1 - $ after / before`), as in
+  # MathJax and Jupyter; docs/_hooks/maths.py typesets it.
   - pymdownx.arithmatex:
       generic: true
+      smart_dollar: false
   - pymdownx.details
   - pymdownx.highlight:
       anchor_linenums: true
@@ -67,9 +77,8 @@ markdown_extensions:
       base_path: ["."]
       check_paths: true
 
-extra_javascript:
-  - javascripts/mathjax.js
-  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+extra_css:
+  - katex/katex.min.css
 
 plugins:
   - search
