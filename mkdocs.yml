@@ -133,6 +133,7 @@ nav:
       - Robustness (noise, mismatch): guides/robustness.md
   - Command line: cli.md
   - The paper's experiments: paper.md
+  - The paper, in our words: paper-notes.md
   - Examples:
       - Quickstart: notebooks/01_quickstart.ipynb
       - Sensor network: notebooks/02_sensor_network.ipynb
