@@ -40,9 +40,10 @@ validation:
 
 # The notebooks live in `notebooks/` (the test suite executes them there): one hook adds
 # them to the site as pages, which mkdocs-jupyter renders with their stored outputs
-# (`execute: false`). Another writes the `nejax --help` texts into cli.md. The last
-# typesets every formula with KaTeX at build time (`docs/katex/`): the site loads
-# nothing from the network and runs no script for its maths.
+# (`execute: false`), and points their `../docs/*.md` links at the site's pages.
+# Another writes the `nejax --help` texts into cli.md. The last typesets every formula
+# with KaTeX at build time (`docs/katex/`): the site loads nothing from the network
+# and runs no script for its maths.
 hooks:
   - docs/_hooks/notebooks.py
   - docs/_hooks/cli_help.py

@@ -1,5 +1,6 @@
-"""Careful numba baselines for `benchmarks/work_precision.py`: the closed loop of
-NOTES.md written out for one problem, integrated trajectory by trajectory.
+"""Careful numba baselines for `benchmarks/work_precision.py`: the closed loop of the
+documentation page "The paper, in our words" (`docs/paper-notes.md`) written out for
+one problem, integrated trajectory by trajectory.
 
 What an expert would write for a Monte-Carlo batch of one of these closed loops on a
 CPU, and what this module generates from a `wp_problems.Problem`:

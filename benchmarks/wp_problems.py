@@ -15,8 +15,8 @@ Problems (issue 14):
 In every problem $w(0)$ is drawn uniformly from the box that `nejax montecarlo` uses,
 `nejax._montecarlo_cli.disturbance_box(w0, 0.2)` around the nominal $w_0$.
 
-The baselines' state is the closed loop of NOTES.md without padding: per agent its
-chain $x_i, v_i^1, \\dots, v_i^{r_i-1}$ (each of size $n_i$), then per agent
+The baselines' state is the closed loop of `docs/paper-notes.md` without padding: per
+agent its chain $x_i, v_i^1, \\dots, v_i^{r_i-1}$ (each of size $n_i$), then per agent
 $\\xi_i$ ($q_i$), then $w_i$ ($q_i$), then (partial information) per agent its
 estimates of the *other* agents' blocks ($n - n_i$). `pack` maps a nejax `LoopState`
 to that vector.

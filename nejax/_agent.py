@@ -67,7 +67,7 @@ class Agents(eqx.Module):
 
     Agent `i` is an $r_i$-th order integrator $x_i^{(r_i)} = u_i + d_i$ with
     disturbance $d_i = D_i w_i$, $\\dot w_i = S_i w_i$, running the law of the paper
-    (see `NOTES.md`): gradient play at the prediction
+    (documentation page "The paper, in our words"): gradient play at the prediction
     $\\gamma_i = x_i + \\sum_k c_k x_i^{(k)}$, a reduced-order internal-model observer
     $\\xi_i$ with gain $K_i$ and, in partial information, Laplacian consensus on
     estimates.

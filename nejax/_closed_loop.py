@@ -1,4 +1,5 @@
-"""The closed loop of NOTES.md: one law for every order, full or partial information."""
+"""The closed loop of the documentation page "The paper, in our words": one law for
+every order, full or partial information."""
 
 from typing import Optional
 

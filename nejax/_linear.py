@@ -1,6 +1,7 @@
 """The exact fast path for linear closed loops (quadratic games, linear agents).
 
-For a quadratic game every closed loop of NOTES.md is affine in its state,
+For a quadratic game every closed loop of the paper (the documentation page "The
+paper, in our words" states the law) is affine in its state,
 $\\dot y = A y + c$, so with the augmented state $z = (y, 1)$ and
 $\\bar A = [[A, c], [0, 0]]$ the trajectory is exactly $z(t) = e^{\\bar A t} z(0)$.
 `A` comes from `jax.jacfwd` of `ClosedLoop.vector_field` on the flattened state.

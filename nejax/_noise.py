@@ -1,6 +1,7 @@
 """Noisy feedback: additive white noise on what the agents measure, exchange and apply.
 
-The closed loop of `NOTES.md` assumes that agent $i$ measures its partial gradient
+The closed loop of the documentation page "The paper, in our words" assumes that
+agent $i$ measures its partial gradient
 $\\nabla_i J_i(\\gamma^i)$ exactly, receives its neighbours' estimates exactly and
 applies its input $u_i$ exactly. A `Noise` adds white noise at each of these three
 points, each with its own intensity:

@@ -49,7 +49,8 @@ PAPER_FIGURES = {
 DEVIATIONS = (
     "**OSNR parameters** ($a_i$, $b_i$, $c_i$, $n_i^0$, $P^0$, $\\Gamma$): the paper "
     "takes them from a reference whose numbers are not available; nejax uses the set of "
-    "`NOTES.md` (in `summary.json` under `params`), chosen so that the NE is interior "
+    "the documentation page \"The paper, in our words\" (`docs/paper-notes.md`; the "
+    "values are in `summary.json` under `params`), chosen so that the NE is interior "
     "and F strongly monotone near it. OSNR values, hence the figures' scales, differ "
     "from the paper's.",
     "**OSNR graph**: the paper's random graph is not given; nejax draws "

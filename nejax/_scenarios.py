@@ -2,8 +2,9 @@
 
 Every scenario is a frozen `Scenario` holding the game, the agents of each scheme, the
 communication graph (partial information), the initial conditions, the horizon and
-solver settings, and a `params` dictionary with every number it used. Parameters follow
-`NOTES.md`; the ones the paper does not give are documented in each function.
+solver settings, and a `params` dictionary with every number it used. The parameters the
+paper does not give are documented in each function and, with the reason for each, on
+the documentation page "The paper, in our words".
 """
 
 from collections.abc import Sequence
@@ -379,7 +380,8 @@ def osnr(
 ) -> Scenario:
     """Ten channels on one optical link (paper Section VI-A), single integrators.
 
-    Cost: see `osnr_cost`. Defaults are NOTES.md's set, $i = 1..N$, powers in mW and
+    Cost: see `osnr_cost`. Defaults are the set of the documentation page "The paper,
+    in our words" (with the reasons), $i = 1..N$, powers in mW and
     time in units of 100 µs: $P^0 = 2.5$, $a_i = 0.5 + 0.05 i$, $b_i = 1 + 0.1 i$,
     $c_i = 1$, $n_i^0 = 0.05 + 0.005 i$, $\\Gamma_{ij} = 0.02 + 0.001 |i - j|$
     ($\\Gamma_{ii} = 0$). Pilot tones $d_i = P^0 [1 + m_i \\sin(\\omega_i t)]$ with

@@ -1,7 +1,7 @@
 """`ClosedLoop.vector_field` against the paper's closed loops written out literally.
 
 Each reference below is one of the paper's equations (labels in the names) or the
-general law of NOTES.md, per agent, with the selection matrices R_i and S_i built
+general law of docs/paper-notes.md, per agent, with selection matrices R_i, S_i built
 as explicit matrices and the neighbour sums as Python loops.
 """
 
@@ -285,7 +285,8 @@ def multi_int(c, st, r, cvec):
 
 
 def notes_law(c, st, orders, coeffs, internal_model):
-    """The single law of NOTES.md, any orders r_i and coefficients c_i,1..c_i,r-1."""
+    """The single law of docs/paper-notes.md, any orders r_i and coefficients
+    c_i,1..c_i,r-1."""
     pred, sigma, top = [], [], []
     for i in range(c.N):
         r, ci = orders[i], list(coeffs[i])
@@ -478,7 +479,7 @@ def test_vector_field_equals_paper(label, order, partial, internal_model, dist):
     else:
         want = multi_int(c, st, 3, [coefficients[0]])
     _compare(loop, state, want)
-    # The general law of NOTES.md gives the same right-hand side.
+    # The general law of docs/paper-notes.md gives the same right-hand side.
     if order == 1:
         coeffs = [[]] * N
     elif order == 2:

@@ -5,10 +5,16 @@ repository root (outside `docs_dir`). This hook adds each one to the site's file
 `notebooks/<name>.ipynb`, before mkdocs-jupyter renders them with their stored
 outputs (a higher priority runs first), and lists in the nav's "Examples" section
 every notebook that mkdocs.yml does not name yet, titled by its first heading.
+
+A notebook links a documentation page by its path in the repository,
+`[...](../docs/page.md)`, which works on GitHub and in Jupyter; on the site the hook
+points that link at the page (and warns, failing a strict build, if there is none).
 """
 
 import json
+import logging
 from pathlib import Path
+import re
 
 from mkdocs.plugins import event_priority
 from mkdocs.structure.files import File
@@ -16,6 +22,9 @@ from mkdocs.structure.files import File
 
 ROOT = Path(__file__).resolve().parents[2]
 SECTION = "Examples"
+_DOCS_LINK = re.compile(r'href="\.\./docs/([^"#]+\.md)(#[^"]*)?"')
+log = logging.getLogger("mkdocs.hooks.notebooks")
+_files = None
 
 
 def _notebooks() -> list[Path]:
@@ -55,9 +64,25 @@ def on_config(config):
 
 @event_priority(100)
 def on_files(files, config):
+    global _files
     for notebook in _notebooks():
         path = notebook.relative_to(ROOT).as_posix()
         files.append(
             File(path, str(ROOT), config["site_dir"], config["use_directory_urls"])
         )
+    _files = files
     return files
+
+
+def on_post_page(output, page, config):
+    if not page.file.src_uri.endswith(".ipynb"):
+        return output
+
+    def site_link(match):
+        target = _files.get_file_from_path(match[1])
+        if target is None:
+            log.warning(f"{page.file.src_uri} links ../docs/{match[1]}, which is no page")
+            return match[0]
+        return f'href="{target.url_relative_to(page.file)}{match[2] or ""}"'
+
+    return _DOCS_LINK.sub(site_link, output)
