@@ -2,19 +2,19 @@
 generated right-hand sides equal `ClosedLoop.vector_field` to 1e-13 (relative) on
 random states, and the compiled Tsit5 / RK4 integrators reach the reference solution.
 
-numba is not part of the `dev` install, so the module is skipped without it. The
-right-hand sides of all problems are checked as Python (the source numba compiles);
-one problem is compiled and integrated (numba compile times would otherwise dominate).
+numba is part of the `dev` install, so the suite always runs these (an import error
+without it, not a skip). The right-hand sides of all problems are checked as Python
+(the source numba compiles); one problem is compiled and integrated (numba compile
+times would otherwise dominate).
 """
 
 from pathlib import Path
 import sys
 
+import numba  # noqa: F401
 import numpy as np
 import pytest
 
-
-pytest.importorskip("numba")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
