@@ -33,6 +33,40 @@ def _sensor_closed_form(r, d=np.zeros(2)):
     return (2 * total + d - r) / (2 + 2 * n)
 
 
+def _laplacian_lambda2(num_nodes, edges):
+    """lambda_2 of the unweighted graph on `edges` (0-based pairs), from its Laplacian
+    built here by hand and numpy's symmetric eigensolver (independent of `nejax.Graph`),
+    and that adjacency."""
+    a = np.zeros((num_nodes, num_nodes))
+    for i, j in edges:
+        a[i, j] = a[j, i] = 1.0
+    eigenvalues = np.linalg.eigvalsh(np.diag(a.sum(1)) - a)
+    return eigenvalues[1], a
+
+
+# The sensor scenario's documented default graph: the ring 1-2-3-4-5-1 with chords 1-3
+# and 2-4 (1-based, as `sensor_network`'s docstring gives it).
+SENSOR_GRAPH_DOC = [(1, 2), (2, 3), (3, 4), (4, 5), (5, 1), (1, 3), (2, 4)]
+
+
+def test_graph_lambda2_of_hand_built_laplacians():
+    from nejax import _scenarios
+
+    # The sensor graph's Laplacian has the integer spectrum {0, 2, 3, 4, 5}; the
+    # scenario's graph is checked against lambda_2 = 2 in
+    # test_sensor_nash_equilibrium_closed_form.
+    lam2, a = _laplacian_lambda2(5, [(i - 1, j - 1) for i, j in SENSOR_GRAPH_DOC])
+    assert abs(lam2 - 2.0) < 1e-12
+    np.testing.assert_array_equal(_laplacian_lambda2(5, _scenarios.SENSOR_EDGES)[1], a)
+    # OSNR: the stored edge list (`_scenarios.OSNR_GRAPH_EDGES`), by hand.
+    lam2, a = _laplacian_lambda2(10, _scenarios.OSNR_GRAPH_EDGES)
+    graph = scenarios.osnr_graph()
+    np.testing.assert_array_equal(np.asarray(graph.adjacency), a)
+    assert abs(float(graph.lambda2) - lam2) < 1e-12
+    # What the docstrings quote: 2.6136 (4 digits), near the paper's 2.6158.
+    assert f"{lam2:.4f}" == "2.6136" and abs(lam2 - 2.6158) < 3e-3
+
+
 def _osnr_gradient_numpy(x, p):
     """F(x) for the OSNR game, differentiated by hand (independent of `jax.grad`)."""
     a, b, c, n0 = (np.asarray(p[k]) for k in ("a", "b", "c", "n0"))
@@ -53,8 +87,11 @@ def test_sensor_nash_equilibrium_closed_form(order, information):
     assert sc.params["order"] == order and sc.params["disturbance"] == [0.5, 0.0]
     np.testing.assert_allclose(sc.params["K"], 2 * np.eye(2), atol=1e-9)
     if information == "partial":
+        # lambda_2 = 2 exactly (test_graph_lambda2_of_hand_built_laplacians).
         assert sc.graph is not None and sc.graph.is_connected
-        assert float(sc.graph.lambda2) == pytest.approx(2.0)
+        lam2, a = _laplacian_lambda2(5, [(i - 1, j - 1) for i, j in SENSOR_GRAPH_DOC])
+        np.testing.assert_array_equal(np.asarray(sc.graph.adjacency), a)
+        assert abs(float(sc.graph.lambda2) - lam2) < 1e-12 and abs(lam2 - 2.0) < 1e-12
     else:
         assert sc.graph is None and sc.estimates0 is None
 
@@ -114,7 +151,9 @@ def test_osnr_parameters_and_graph(osnr_partial):
     again = draw(jax.random.PRNGKey(30))
     np.testing.assert_array_equal(np.asarray(g.adjacency), np.asarray(again))
     assert g.is_connected
-    assert float(g.lambda2) == pytest.approx(2.6158, abs=0.01)
+    lam2, a = _laplacian_lambda2(10, np.argwhere(np.triu(np.asarray(again)) > 0))
+    np.testing.assert_array_equal(np.asarray(g.adjacency), a)
+    assert abs(float(g.lambda2) - lam2) < 1e-12
     # sigma(S_i - K_i D_i) is the requested pole set for every channel
     agents = sc.agents["internal_model"]
     A = np.asarray(agents.S - agents.K @ agents.D)
@@ -201,4 +240,3 @@ def test_the_stored_osnr_graph_is_the_seeded_random_graph():
         jax.random.PRNGKey(_scenarios.OSNR_GRAPH_SEED), 10, _scenarios.OSNR_EDGE_PROBABILITY
     )
     np.testing.assert_array_equal(np.asarray(drawn), np.asarray(scenarios.osnr_graph().adjacency))
-    assert abs(float(scenarios.osnr_graph().lambda2) - 2.6136) < 1e-4

@@ -509,8 +509,49 @@ def test_worst_objective_by_ascent_on_a_non_quadratic_game():
     assert np.all((w >= -1.0) & (w <= 1.0))
     assert np.isfinite(float(result.worst_value))
     # The score ranks by the largest held-out or candidate loss, so it bounds the
-    # candidates' worst; robust tuning lowered the estimated worst case. (After the
-    # 20 warm-up steps the candidates sit at the vertex (-1, 1), loss 2.9376, as
-    # `nx.worst_case(..., method="ascent")` finds from 8 starts x 50 steps.)
+    # candidates' worst; robust tuning lowered the estimated worst case.
     assert float(result.validation_after) >= float(result.worst_value)
     assert float(result.worst_value) < 0.8 * result.worst_history[0]
+    # The worst case, independently: the ISE at the four vertices of W, from scipy's
+    # solution of the loop written out below. It is the vertex (-1, 1) for the
+    # starting gains (loss 2.9376) and for the tuned ones, where the ascent found it.
+    for agents, found in ((result.initial_agents, result.worst_history[0]),
+                          (result.agents, result.worst_value)):
+        vertices, losses = _quartic_vertex_losses(a, agents)
+        k = int(np.argmax(losses))
+        assert tuple(vertices[k]) == (-1.0, 1.0) and np.sort(losses)[-2] < 0.6 * losses[k]
+        assert float(found) == pytest.approx(losses[k], rel=1e-5)
+    np.testing.assert_array_equal(w[:, 0], [-1.0, 1.0])
+    assert _quartic_vertex_losses(a, result.initial_agents)[1].max() == pytest.approx(2.9376, abs=1e-4)
+
+
+def _quartic_vertex_losses(a, agents, t1=3.0, num_saves=31):
+    """The ISE (trapezoid on `num_saves` saves, as `"ise"`) at the vertices of
+    [-1, 1]^2 of the order-1 internal-model loop of the quartic game above, solved by
+    scipy: x' = -F(x) - zeta + w, xi' = K F(x), zeta = K x + xi (S = 0, D = 1),
+    x(0) = (0.2, -0.1), xi(0) = 0, with F_i = x_i + 0.2 x_i^3 + x_j / 4 - a_i."""
+    import scipy.integrate
+    import scipy.optimize
+
+    a = np.asarray(a)
+    K = np.asarray(agents.broadcast(2).K).reshape(2)
+
+    def F(x):
+        return x + 0.2 * x**3 + 0.25 * x[::-1] - a
+
+    x_star = scipy.optimize.fsolve(F, np.zeros(2), xtol=1e-14)
+    ts = np.linspace(0.0, t1, num_saves)
+    vertices = np.array([(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)])
+    losses = []
+    for w in vertices:
+        def rhs(t, y, w=w):
+            x, xi = y[:2], y[2:]
+            return np.concatenate([-F(x) - (K * x + xi) + w, K * F(x)])
+
+        sol = scipy.integrate.solve_ivp(
+            rhs, (0.0, t1), [0.2, -0.1, 0.0, 0.0], t_eval=ts, rtol=1e-11, atol=1e-12,
+            method="DOP853",
+        )
+        e2 = np.sum((sol.y[:2].T - x_star) ** 2, axis=1)
+        losses.append(np.sum(0.5 * (e2[1:] + e2[:-1]) * np.diff(ts)))
+    return vertices, np.array(losses)
