@@ -3,6 +3,15 @@ noise added where it enters, the SDE path reduces to the ODE without noise, and 
 Monte-Carlo second moments agree with the exact Lyapunov values of
 `nejax.stationary_covariance` within their statistical error.
 
+**The noise semantics are pinned independently of `diffusion_matrix`** (a wrong
+intensity there would change the Monte-Carlo and the Lyapunov values alike): by closed
+forms written from the documented model ($\\sigma\\,dW$, covariance rate $\\sigma^2$, a
+matrix $\\Sigma$ with rate $\\Sigma\\Sigma^\\top$): Ornstein-Uhlenbeck agents
+($\\sigma^2 / (2a)$), a damped order-2 agent, the sensor network ($\\tfrac56\\sigma^2$ and
+$\\tfrac{15}{28}\\sigma^2$ from the spectrum of its game), communication noise from a
+linear SDE built here by hand and scipy's Lyapunov solver; and the sensor network's
+Monte-Carlo run is compared with its closed form, not with nejax's Lyapunov value.
+
 **The statistical tests.** Every trajectory starts at the equilibrium (so its mean stays
 at $x^*$) and has its own Brownian key, so the trajectories are independent. Each one's
 time average of $\\|x - x^*\\|^2$ over $[t_b, t_1]$ is one sample; their mean has the
@@ -22,6 +31,7 @@ import jax.numpy as jnp
 from montecarlo_helpers import TINY_AGENTS, TINY_GAME, TINY_X_STAR
 import numpy as np
 import pytest
+import scipy.linalg
 from test_exact import (
     EXOSYSTEMS,
     quadratic_costs,
@@ -164,6 +174,124 @@ def test_intensity_forms_scalar_per_agent_and_matrix():
 # The exact second moments.
 
 
+def scalar_game(a):
+    """Decoupled scalar agents $J_i = a_i x_i^2 / 2 + x_i$: $F(x) = a \\odot x + 1$."""
+    a = jnp.asarray(a)
+    return nx.Game(lambda i, x: 0.5 * a[i] * x[i, 0] ** 2 + x[i, 0], num_agents=a.shape[0])
+
+
+def test_ornstein_uhlenbeck_closed_forms():
+    # Order 1, no internal model: dx_i = -(a_i x_i + 1) dt - dG_i + dA_i with the
+    # gradient noise G and the actuation noise A. Agent i is an OU process; with the
+    # covariance rate R of the total noise, E[(x - x*)(x - x*)^T] = R_ij / (a_i + a_j)
+    # and, from a deterministic start, agent i's variance is R_ii (1 - e^{-2 a_i t}) /
+    # (2 a_i).
+    a = np.array([1.5, 0.5])
+    x_star = -1.0 / a[:, None]
+    game, agents = scalar_game(a), nx.Agents(order=1)
+    # A scalar gradient intensity and one per agent on the actuation.
+    noise = nx.Noise(gradient=0.3, actuation=[0.2, 0.4])
+    cov = nx.stationary_covariance(game, agents, None, noise, x_star=x_star)
+    rate = np.diag(0.3**2 + np.array([0.2, 0.4]) ** 2)
+    np.testing.assert_allclose(np.asarray(cov.ne_covariance), rate / (a[:, None] + a), rtol=1e-10, atol=1e-14)
+    ts = np.array([0.0, 0.3, 2.0])
+    want = np.sum(np.diag(rate)[:, None] * (1 - np.exp(-2 * a[:, None] * ts)) / (2 * a[:, None]), 0)
+    np.testing.assert_allclose(np.asarray(cov.transient_mean_square(ts)), want, rtol=1e-10, atol=1e-14)
+    # A matrix: M dW with covariance rate M M^T (correlated agents), not M^T M.
+    M = np.array([[0.3, -0.1, 0.2], [0.1, 0.4, 0.0]])
+    cov = nx.stationary_covariance(game, agents, None, nx.Noise(gradient=M), x_star=x_star)
+    np.testing.assert_allclose(np.asarray(cov.ne_covariance), M @ M.T / (a[:, None] + a), rtol=1e-10)
+
+
+def test_order_two_agent_closed_form():
+    # Order 2, no internal model: v' = -(F(x + b v) + v / b) + noise, i.e.
+    # x'' + (a b + 1 / b) x' + a x = sigma W' for the actuation noise (and -sigma W'
+    # for the gradient noise): stationary Var(x) = sigma^2 / (2 a (a b + 1 / b)).
+    a, b, s_g, s_a = np.array([1.5, 0.5]), 0.7, 0.2, 0.3
+    cov = nx.stationary_covariance(
+        scalar_game(a), nx.Agents(order=2, b=b), None, nx.Noise(gradient=s_g, actuation=s_a),
+        x_star=-1.0 / a[:, None],
+    )
+    want = (s_g**2 + s_a**2) / (2 * a * (a * b + 1 / b))
+    np.testing.assert_allclose(np.asarray(cov.ne_covariance), np.diag(want), rtol=1e-10, atol=1e-14)
+
+
+def sensor_unit_mean_squares():
+    """The sensor network's stationary E||x - x*||^2 per unit intensity, by hand.
+
+    Per axis $F(x) = Q x + r$ with $Q = (2 + 2N) I - 2\\,1 1^\\top$ ($N = 5$; eigenvalues
+    12 four times and 2), the two axes alike. Gradient noise: the observer error obeys
+    $\\dot\\rho = -K\\rho$ whatever the feedback, so each mode $\\lambda$ of $Q$ is the
+    OU process $dx = -\\lambda x\\,dt - \\sigma\\,dW$ with or without the internal
+    model: $\\sigma^2 / (2\\lambda)$. Actuation noise, internal model ($K = 2$):
+    $\\dot x = -\\lambda x + \\rho + \\sigma\\dot W$, $\\dot\\rho = -K\\rho - K\\sigma\\dot W$,
+    the transfer function $\\sigma s / ((s + \\lambda)(s + K))$, whose variance is
+    $\\sigma^2 / (2(\\lambda + K))$; gradient play: $\\sigma^2 / (2\\lambda)$."""
+    lam = np.linalg.eigvalsh(12.0 * np.eye(5) - 2.0 * np.ones((5, 5)))
+    k = 2.0
+    gradient = 2 * np.sum(1 / (2 * lam))
+    return {
+        ("gradient", "internal_model"): gradient,
+        ("gradient", "gradient_play"): gradient,
+        ("actuation", "internal_model"): 2 * np.sum(1 / (2 * (lam + k))),
+        ("actuation", "gradient_play"): gradient,
+    }
+
+
+def test_sensor_network_unit_mean_squares_closed_form():
+    unit = sensor_unit_mean_squares()
+    np.testing.assert_allclose(unit["gradient", "internal_model"], 5 / 6, rtol=1e-14)
+    np.testing.assert_allclose(unit["actuation", "internal_model"], 15 / 28, rtol=1e-14)
+    sc = nx.scenarios.sensor_network(1, "full")
+    for scheme in ("internal_model", "gradient_play"):
+        for channel, other in (("gradient", "actuation"), ("actuation", "gradient")):
+            noise = nx.Noise(**{channel: 1.0, other: 0.0})  # one structure: one compile
+            cov = nx.stationary_covariance(sc.game, sc.agents[scheme], None, noise, x_star=sc.x_star)
+            np.testing.assert_allclose(
+                float(cov.mean_square_ne_error), unit[channel, scheme], rtol=1e-9,
+                err_msg=f"{channel} noise, {scheme}",
+            )
+
+
+def test_communication_noise_against_a_hand_built_lyapunov_equation():
+    # Three scalar order-1 agents without internal model on a weighted triangle. The
+    # state is the stacked estimates G (G[i, i] = x_i, agent i's own action). From the
+    # documented law, with agent j broadcasting G[j] + sigma_j W'_j (n noises per
+    # sender): e_i = sum_j a_ij (G[i] - G[j] - sigma_j W'_j), every entry of G[i]
+    # moves by -e_i, and the own entry also by -(Q G[i] + r)_i - s_g W'^g_i +
+    # (S_a W'^a)_i. So vec(G)' = M vec(G) + c + B W' with M = -(L kron I) - P (P the
+    # game's rows on the own entries), and Var = the Lyapunov solution (scipy).
+    N = 3
+    Q = np.array([[2.0, 0.3, -0.2], [0.4, 2.5, 0.1], [-0.1, 0.2, 1.8]])
+    r = np.array([0.5, -1.0, 0.2])
+    adj = np.array([[0.0, 1.0, 0.5], [1.0, 0.0, 2.0], [0.5, 2.0, 0.0]])
+    s_c, s_g = np.array([0.1, 0.3, 0.2]), 0.2
+    S_a = np.array([[0.1, 0.0], [0.2, -0.1], [0.0, 0.3]])
+    L = np.diag(adj.sum(1)) - adj
+    own = [i * N + i for i in range(N)]
+    P = np.zeros((N * N, N * N))
+    for i in range(N):
+        P[own[i], i * N : (i + 1) * N] = Q[i]
+    M = -np.kron(L, np.eye(N)) - P
+    assert np.max(np.linalg.eigvals(M).real) < 0
+    B_comm = np.kron(adj, np.eye(N)) @ np.diag(np.repeat(s_c, N))
+    B_grad = np.zeros((N * N, N))
+    B_act = np.zeros((N * N, 2))
+    B_grad[own, range(N)] = -s_g
+    B_act[own] = S_a
+    B = np.concatenate([B_comm, B_grad, B_act], axis=1)
+    X = scipy.linalg.solve_continuous_lyapunov(M, -B @ B.T)
+    want = X[np.ix_(own, own)]
+
+    from helpers import quadratic_game
+
+    noise = nx.Noise(gradient=s_g, communication=s_c, actuation=S_a)
+    x_star = -np.linalg.solve(Q, r)
+    cov = nx.stationary_covariance(quadratic_game(Q, r), nx.Agents(order=1), nx.Graph(adj), noise, x_star=x_star)
+    np.testing.assert_allclose(np.asarray(cov.ne_covariance), want, rtol=1e-9, atol=1e-14)
+
+
+
 def test_stationary_covariance_solves_the_lyapunov_equation_under_jit_vmap_and_grad():
     game, agents, graph, _, _, x_star = heterogeneous_loop()
     noise = nx.Noise(gradient=0.2, communication=0.1, actuation=[0.1, 0.2, 0.3])
@@ -293,30 +421,37 @@ def test_the_default_step_resolves_the_fastest_mode_and_lands_on_the_saves():
 # Monte-Carlo against the exact stationary second moment.
 
 
-def assert_inside_three_standard_errors(result, cov, burn_in):
+def assert_inside_three_standard_errors(result, cov, burn_in, exact=None):
+    """`exact`: the stationary mean square (default: `cov`'s)."""
     stats = result.noise_statistics
-    exact = float(cov.mean_square_ne_error)
+    exact = float(cov.mean_square_ne_error) if exact is None else exact
     mean, se = stats.stationary_mean_square, stats.stationary_mean_square_stderr
     assert stats.num_stationary == result.num_trajectories
     # The transient left at the burn-in is negligible against the statistical error.
-    assert exact - float(cov.transient_mean_square(burn_in)) < 1e-4 * exact < 0.1 * se
+    assert float(cov.mean_square_ne_error - cov.transient_mean_square(burn_in)) < 1e-4 * exact < 0.1 * se
     assert se < 0.06 * exact, "too few samples: the test could not fail"
     assert abs(mean - exact) < 3.0 * se, (mean, se, exact)
     return mean, se, exact
 
 
-def test_sensor_network_mean_square_matches_the_lyapunov_value():
+def test_sensor_network_mean_square_matches_the_closed_form():
+    # The Monte-Carlo run against the closed form of sensor_unit_mean_squares (the
+    # gradient and actuation noises are independent: their mean squares add), not
+    # against nejax's own Lyapunov value: a wrong diffusion fails here.
     sc = nx.scenarios.sensor_network(1, "full")
     agents = sc.agents["internal_model"]
     noise = nx.Noise(gradient=0.3, actuation=0.2)
     cov = nx.stationary_covariance(sc.game, agents, None, noise, x_star=sc.x_star)
+    unit = sensor_unit_mean_squares()
+    exact = 0.3**2 * unit["gradient", "internal_model"] + 0.2**2 * unit["actuation", "internal_model"]
+    np.testing.assert_allclose(float(cov.mean_square_ne_error), exact, rtol=1e-9)
     eq = nx.ClosedLoop(sc.game, agents).equilibrium(sc.x_star)
     result = nx.montecarlo(
         sc.game, agents, np.zeros((16, 5, 2)), t1=10.0, num_saves=101, burn_in=4.0,
         key=jax.random.PRNGKey(0), x0=sc.x_star, xi0=eq.observer, x_star=sc.x_star,
         noise=noise, progress=False,
     )
-    mean, se, exact = assert_inside_three_standard_errors(result, cov, 4.0)
+    mean, se, exact = assert_inside_three_standard_errors(result, cov, 4.0, exact)
     low, high = result.noise_statistics.band(3.0)
     inside = (low[40:] <= exact) & (exact <= high[40:])
     assert inside.mean() > 0.9  # the per-time band, mostly
