@@ -78,8 +78,9 @@ class StationaryCovariance(eqx.Module):
       actions $x$ (flat profile order), shape `(n, n)`.
     - `A`, `B`: the error dynamics and the noise input ($de = A e\\,dt + B\\,dW$).
     - `x_star`: the Nash equilibrium.
-    - `stable`: whether $A$ is Hurwitz (else there is no stationary law and the
-      covariances are NaN).
+    - `stable`: whether $A$ is Hurwitz. A loop that is not has no stationary law:
+      `stationary_covariance` refuses it with a `ValueError`, and under `jit` or `vmap`
+      (where it cannot raise) returns this flag `False` and NaN covariances.
     - `exact`: `True` for a quadratic game; `False` for the linearisation of another.
 
     `mean_square_ne_error` is $\\operatorname{tr}(C\\Sigma_\\infty C^\\top)$, the stationary
@@ -110,6 +111,14 @@ class StationaryCovariance(eqx.Module):
         deterministic initial state at $t = 0$: $\\Sigma(t) = \\Sigma_\\infty -
         e^{At}\\Sigma_\\infty e^{A^\\top t}$, the solution of the covariance ODE
         $\\dot\\Sigma = A\\Sigma + \\Sigma A^\\top + BB^\\top$, $\\Sigma(0) = 0$."""
+        if not check.is_traced(ts):
+            times = check.finite_array("ts", ts)
+            if np.any(times < 0):
+                raise ValueError(
+                    f"`ts` must be >= 0, got {times.min():g}: the times count from the "
+                    "deterministic start at t = 0, before which the noise has not acted "
+                    "(the formula would give negative mean squares there)."
+                )
         return _transient(self, jnp.asarray(ts, self.A.dtype))
 
 
@@ -153,7 +162,8 @@ def stationary_covariance(
 
     **Returns:** a `StationaryCovariance`; `.mean_square_ne_error` and
     `.rms_ne_error` are what `nejax.montecarlo(..., noise=noise)` estimates in its
-    `noise_statistics` once the transients have died out.
+    `noise_statistics` once the transients have died out. A loop that does not
+    converge has none: a `ValueError` (`stable=False` and NaN under `jit`/`vmap`).
     """
     loop = ClosedLoop(game, agents, graph)
     if noise is None:
@@ -163,7 +173,27 @@ def stationary_covariance(
         )
     check_noise(noise, loop)
     x_flat, exact = _equilibrium(game, x_star)
-    return _stationary_covariance(loop, noise, x_flat, exact)
+    cov = _stationary_covariance(loop, noise, x_flat, exact)
+    refuse_unstable(cov.A, cov.stable, "stationary_covariance", "no stationary covariance")
+    return cov
+
+
+def refuse_unstable(A, stable, where: str, what: str) -> None:
+    """The `ValueError` of a loop that does not converge, when `stable` is concrete
+    (under `jit`/`vmap` the result's `stable` flag and its NaN say so instead)."""
+    if check.is_traced(stable) or bool(stable):
+        return
+    A = np.asarray(A)
+    if np.all(np.isfinite(A)):
+        abscissa = np.max(np.linalg.eigvals(A).real)
+        why = f"the largest real part of the eigenvalues of its error dynamics is {abscissa:.3g}"
+    else:
+        why = "its error dynamics are not finite"
+    raise ValueError(
+        f"`{where}`: the closed loop does not converge to its equilibrium ({why}), so "
+        f"there is {what}. Choose gains that stabilise it (`nejax.certify` checks "
+        "them), or simulate the loop."
+    )
 
 
 @eqx.filter_jit
@@ -193,7 +223,9 @@ class FrequencyResponse(eqx.Module):
     - `H`: $H(j\\omega)$, complex, shape `(F, n, n)`: a disturbance tone
       $d(t) = \\mathrm{Re}(a\\,e^{j\\omega t})$ ($a \\in C^n$, flat profile order) leaves
       $x(t) - x^* = \\mathrm{Re}(H(j\\omega)\\,a\\,e^{j\\omega t})$ in steady state.
-    - `x_star`, `stable` ($A$ Hurwitz: else there is no steady state), `exact`.
+    - `x_star`, `stable` ($A$ Hurwitz), `exact`. A loop that is not Hurwitz has no
+      steady state: `frequency_response` refuses it with a `ValueError`, and under
+      `jit` or `vmap` (where it cannot raise) returns `stable=False` and a NaN `H`.
 
     `amplitude(a)` is $c = H(j\\omega) a$ per frequency (the complex amplitude of
     $x - x^*$); `peak_ne_error(a)` and `rms_ne_error(a)` are the largest value and the
@@ -246,7 +278,8 @@ def frequency_response(
     **Returns:** a `FrequencyResponse`: `H` of shape `(F, n, n)` maps the complex
     amplitude of a disturbance on the actions (flat profile order) to that of
     $x - x^*$. `nejax.simulate(..., plant_disturbance=...)` reaches this response
-    once the transients have died out.
+    once the transients have died out. A loop that does not converge has no steady
+    state: a `ValueError` (`stable=False` and a NaN `H` under `jit`/`vmap`).
     """
     loop = ClosedLoop(game, agents, graph)
     if check.is_traced(omegas):
@@ -259,7 +292,9 @@ def frequency_response(
             raise ValueError(f"`omegas` must be >= 0 (angular frequencies), got {w}.")
         w = check.to_device(w, jnp.result_type(float))
     x_flat, exact = _equilibrium(game, x_star)
-    return _frequency_response(loop, w, x_flat, exact)
+    fr, A = _frequency_response(loop, w, x_flat, exact)
+    refuse_unstable(A, fr.stable, "frequency_response", "no steady-state response")
+    return fr
 
 
 @eqx.filter_jit
@@ -282,7 +317,9 @@ def _frequency_response(loop, omegas, x_flat, exact):
         X = jnp.linalg.solve(1j * w * eye - A, B_d.astype(eye.dtype))
         return X[:n_x]
 
-    H = jax.vmap(at)(omegas)
-    return FrequencyResponse(
-        omegas=omegas, H=H, x_star=x_star, stable=stable & eig_ok, exact=bool(exact)
+    stable = stable & eig_ok
+    H = jnp.where(stable, jax.vmap(at)(omegas), jnp.nan)
+    response = FrequencyResponse(
+        omegas=omegas, H=H, x_star=x_star, stable=stable, exact=bool(exact)
     )
+    return response, A

@@ -80,6 +80,13 @@ def disconnected(n=3):
 
 
 SPLIT_BATCH = nx.Graph.stack([RING3, disconnected()])
+# F(x) = -(2 I + 0.5) x + 1: x' = -F(x) runs away from the NE.
+UNSTABLE3 = quadratic_game(-(2.0 * np.eye(3) + 0.5), np.ones(3))
+
+
+def _transient_before_the_start():
+    cov = nx.stationary_covariance(GAME3, AGENTS1, None, nx.Noise(gradient=0.1), x_star=X3)
+    return cov.transient_mean_square([-1.0, 1.0])
 
 
 def _growing_graph_batches():
@@ -367,6 +374,9 @@ CASES = [
     ("stationary_covariance communication", lambda: nx.stationary_covariance(GAME3, AGENTS1, None, nx.Noise(communication=0.1)), ValueError, "communication noise acts on the estimates", S),
     ("frequency_response omegas < 0", lambda: nx.frequency_response(GAME3, AGENTS1, None, [-1.0]), ValueError, "`omegas` must be >= 0", S),
     ("frequency_response omegas empty", lambda: nx.frequency_response(GAME3, AGENTS1, None, []), ValueError, "`omegas` is empty", S),
+    ("stationary_covariance unstable", lambda: nx.stationary_covariance(UNSTABLE3, AGENTS1, None, nx.Noise(gradient=0.1), x_star=-X3), ValueError, r"`stationary_covariance`: the closed loop does not converge .* there is no stationary covariance", C),
+    ("frequency_response unstable", lambda: nx.frequency_response(UNSTABLE3, AGENTS1, None, [0.0, 1.0], x_star=-X3), ValueError, r"`frequency_response`: the closed loop does not converge .* there is no steady-state response", C),
+    ("transient_mean_square t < 0", _transient_before_the_start, ValueError, "`ts` must be >= 0, got -1: the times count from the deterministic start", C),
     # scenarios
     ("scenario name", lambda: nx.scenarios.get("osnr"), ValueError, "Unknown scenario 'osnr'", S),
     ("scenario sensor order", lambda: nx.scenarios.sensor_network(order=3), ValueError, "`order` must be 1", S),

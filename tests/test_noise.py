@@ -203,6 +203,23 @@ def test_ornstein_uhlenbeck_closed_forms():
     np.testing.assert_allclose(np.asarray(cov.ne_covariance), M @ M.T / (a[:, None] + a), rtol=1e-10)
 
 
+def test_an_unstable_loop_is_flagged_under_jit():
+    # a_0 = -1: agent 0's x' = x - 1 runs away: no stationary law and no steady state.
+    # Called on concrete values both refuse it (test_errors.py); under jit, where they
+    # cannot raise, they flag it and return NaN.
+    game, agents = scalar_game([-1.0, 0.5]), nx.Agents(order=1)
+    noise = nx.Noise(gradient=0.1)
+
+    @eqx.filter_jit
+    def traced(x):
+        cov = nx.stationary_covariance(game, agents, None, noise, x_star=x)
+        return cov, nx.frequency_response(game, agents, None, [0.0, 1.0], x_star=x)
+
+    cov, fr = traced(jnp.array([[1.0], [-2.0]]))
+    assert not bool(cov.stable) and np.all(np.isnan(np.asarray(cov.ne_covariance)))
+    assert not bool(fr.stable) and np.all(np.isnan(np.asarray(fr.H)))
+
+
 def test_order_two_agent_closed_form():
     # Order 2, no internal model: v' = -(F(x + b v) + v / b) + noise, i.e.
     # x'' + (a b + 1 / b) x' + a x = sigma W' for the actuation noise (and -sigma W'
