@@ -58,6 +58,11 @@ class Noise(eqx.Module):
     noise is $\\Sigma\\, dW$ with covariance rate $\\Sigma \\Sigma^\\top$: correlated
     noise. Entries may be traced (`jax.vmap` over a noise level, `jax.grad` of
     `nejax.stationary_covariance`).
+
+    A `Noise` has noise: at least one channel must be set, and not every intensity may
+    be zero (a `ValueError` otherwise). The noise-free loop is `noise=None`, an ODE
+    solved to `rtol`/`atol`; a zero noise would run the SDE solver at a fixed step
+    chosen for the noise, not for that accuracy. (Traced intensities are not checked.)
     """
 
     gradient: Optional[Array]
@@ -74,6 +79,21 @@ class Noise(eqx.Module):
         given = dict(gradient=gradient, communication=communication, actuation=actuation)
         for name, value in given.items():
             setattr(self, name, _intensity(name, value))
+        set_ = {name: value for name, value in given.items() if value is not None}
+        if not set_:
+            raise ValueError(
+                "Noise: no channel is set; pass an intensity for at least one of "
+                "`gradient`, `communication` and `actuation` (e.g. "
+                "`nejax.Noise(gradient=0.1)`), or use `noise=None` for the noise-free loop."
+            )
+        if not is_traced(set_) and all(not np.asarray(getattr(self, c)).any() for c in set_):
+            shown = ", ".join(f"`{name}`" for name in set_)
+            raise ValueError(
+                f"Noise: every intensity given ({shown}) is zero: that is the noise-free loop. "
+                "Use `noise=None` (an ODE solved to `rtol`/`atol`; the SDE solver's fixed "
+                "step is chosen for the noise, not for that accuracy), or a non-zero "
+                "intensity."
+            )
 
     @property
     def channels(self) -> tuple[str, ...]:

@@ -344,9 +344,11 @@ def test_stationary_covariance_solves_the_lyapunov_equation_under_jit_vmap_and_g
 
 
 def tiny_sde(sigma, key, w0=((0.5,), (-0.3,)), **kw):
+    """`sigma`: the gradient intensity, or a `Noise` of that structure."""
+    noise = sigma if isinstance(sigma, nx.Noise) else nx.Noise(gradient=sigma)
     return nx.simulate(
-        TINY_GAME, TINY_AGENTS, t1=4.0, num_saves=41, noise=nx.Noise(gradient=sigma),
-        key=key, w0=np.asarray(w0), **kw,
+        TINY_GAME, TINY_AGENTS, t1=4.0, num_saves=41, noise=noise, key=key,
+        w0=np.asarray(w0), **kw,
     )
 
 
@@ -356,11 +358,15 @@ def test_without_noise_the_sde_path_is_the_ode_and_converges_at_order_two():
         x_star=TINY_X_STAR, rtol=1e-12, atol=1e-12,
     )
     key = jax.random.PRNGKey(0)
-    tiny_sde(0.0, key, dt0=0.05, x_star=TINY_X_STAR)  # compiles
+    # `nejax.Noise` refuses a zero intensity (that is `noise=None`, see test_errors.py);
+    # set past its check, a zero runs the SDE solver on the drift alone, in the program
+    # of the noisy runs below (the intensity is data).
+    zero = eqx.tree_at(lambda n: n.gradient, nx.Noise(gradient=1.0), jnp.zeros(()))
+    tiny_sde(zero, key, dt0=0.05, x_star=TINY_X_STAR)  # compiles
     errors = []
     for dt0 in (0.02, 0.01):
         with COMPILES as compiled:
-            sde = tiny_sde(0.0, key, dt0=dt0, x_star=TINY_X_STAR)
+            sde = tiny_sde(zero, key, dt0=dt0, x_star=TINY_X_STAR)
         assert compiled.count == 0  # the step is data: one program for every step
         assert sde.status == "successful"
         assert float(sde.stats["dt"]) == dt0
