@@ -384,6 +384,14 @@ def _fixed_step(dt, t1, max_steps, method, noise, plant_disturbance) -> Optional
             "`dt` fixes the step of an ODE solve, but `method='linear'` is exact and "
             "has no step; drop `dt`, or pass `method='batched'` or `'vmap'`."
         )
+    if dt > t1:
+        # diffrax would clip the step to the horizon: one step of t1, not of `dt`, and
+        # the result would report a step the solve never took.
+        raise ValueError(
+            f"`dt`={dt:g} is longer than the horizon `t1`={t1:g}: the solve would take "
+            "a single step of t1, not the step asked. Pass `dt` <= `t1`, small enough "
+            "to resolve the loop's fastest mode."
+        )
     steps = int(np.ceil(t1 / dt * (1 - 1e-12)))
     if steps > max_steps:
         raise ValueError(
@@ -606,6 +614,11 @@ def _parameter_sweep(game: Game, params, x_star, dtype):
             "of the shape of the matching leaf of `game.params`."
         )
     count = sizes.pop()
+    if count < 1:
+        raise ValueError(
+            "`params` holds no parameter set (its leading batch axis has size 0); pass "
+            "at least one, or `params=None` for the game's own `game.params`."
+        )
     like = jax.tree_util.tree_map(lambda a, b: check.to_device(a, b.dtype), host, game.params)
 
     def game_with(k):

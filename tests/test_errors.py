@@ -82,6 +82,7 @@ def disconnected(n=3):
 SPLIT_BATCH = nx.Graph.stack([RING3, disconnected()])
 # F(x) = -(2 I + 0.5) x + 1: x' = -F(x) runs away from the NE.
 UNSTABLE3 = quadratic_game(-(2.0 * np.eye(3) + 0.5), np.ones(3))
+PGAME3 = nx.Game(lambda i, x, p: x[i, 0] ** 2 + p["a"][i] * x[i, 0], num_agents=3, params={"a": np.ones(3)})
 
 
 def _transient_before_the_start():
@@ -369,6 +370,8 @@ CASES = [
     ("montecarlo dt linear", lambda: montecarlo(dt=0.1, method="linear"), ValueError, "`method='linear'` is exact and has no step", S),
     ("montecarlo dt with noise", lambda: montecarlo(dt=0.1, noise=nx.Noise(gradient=0.1)), ValueError, "takes its step from `dt0`", S),
     ("montecarlo dt max_steps", lambda: montecarlo(dt=1e-3, max_steps=10), ValueError, r"`dt`=0.001 needs 1000 steps to reach `t1`=1, more than `max_steps`=10", S),
+    ("montecarlo dt > t1", lambda: montecarlo(dt=2.0), ValueError, r"`dt`=2 is longer than the horizon `t1`=1: the solve would take a single step", S),
+    ("montecarlo params empty", lambda: montecarlo(game=PGAME3, params={"a": np.zeros((0, 3))}, x_star=None), ValueError, "`params` holds no parameter set", S),
     ("montecarlo noise dt0 0", lambda: montecarlo(noise=nx.Noise(gradient=0.1), dt0=0.0), ValueError, "`dt0` must be > 0", S),
     ("montecarlo plant W shape", lambda: montecarlo(plant_disturbance=nx.disturbance.sinusoid(1.0), W=nx.Box(np.zeros((3, 3)), np.ones((3, 3)))), ValueError, r"does not broadcast to the exosystem-state shape \(N, q\) = \(3, 2\)", S),
     ("montecarlo plant d(t) with W", lambda: montecarlo(plant_disturbance=lambda t: jnp.zeros(3)), ValueError, "`W`: a callable `plant_disturbance` d\\(t\\) has no exosystem state", S),
