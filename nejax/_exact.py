@@ -51,7 +51,7 @@ from ._game import Game, own_gradients
 from ._graph import Graph
 from ._linear import affine_parts, expm, flat_vector_field
 from ._lyapunov import solve_lyapunov
-from ._sets import Ball, Box, live_entries
+from ._sets import Ball, Box, check_shape, live_entries
 
 
 EXACT_LOSSES = ("ise", "itse")
@@ -144,6 +144,7 @@ class QuadraticLoss(eqx.Module):
         `W.sample` draws): $\\operatorname{tr}(M\\,\\mathbb{E}[w_0 w_0^\\top]) +
         2 m^\\top \\mathbb{E}[w_0] + c$, from `W.mean` and `W.second_moment`."""
         _check_set(W, "W", "the exact expectation")
+        check_shape(W, self.m.shape[-2:])
         return _expectation(self, W)
 
 
@@ -327,14 +328,16 @@ def exact_loss(
     `jit`-, `vmap`- and `grad`-able; the quadratic check runs on the host when the
     game's parameters are concrete.
     """
-    require_quadratic(game)
     if not isinstance(agents, Agents):
         raise TypeError(
             f"`agents` must be a `nejax.Agents`, got {type(agents).__name__}."
         )
     loss = _loss_name(loss)
     horizon = _horizon(t1)
-    ClosedLoop(game, agents, graph)  # checks the structure
+    # The structure (game, agents, graph: sizes, connectivity) on the host, before the
+    # quadratic check compiles anything.
+    ClosedLoop(game, agents, graph)
+    require_quadratic(game)
     initial = initial_conditions(
         game, agents, graph is not None, x0, v0, xi0, estimates0
     )

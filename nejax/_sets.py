@@ -17,6 +17,26 @@ def live_entries(sizes, q: int) -> np.ndarray:
     return np.arange(q)[None, :] < np.asarray(sizes, dtype=int).reshape(-1, 1)
 
 
+def check_shape(W, shape: tuple[int, ...], name: str = "W") -> None:
+    """A `ValueError` unless the bounds of `W` (a `Box` or a `Ball`) broadcast to the
+    exosystem-state shape `shape`."""
+    bounds = (("low", W.low), ("high", W.high)) if isinstance(W, Box) else (
+        ("center", W.center),
+    )
+    shape = tuple(shape)
+    for field, bound in bounds:
+        try:
+            ok = np.broadcast_shapes(np.shape(bound), shape) == shape
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ValueError(
+                f"`{name}`: its `{field}` of shape {np.shape(bound)} does not broadcast "
+                f"to the exosystem-state shape (N, q) = {shape}; give one bound per "
+                "entry of w(0), or a scalar."
+            )
+
+
 class Box(eqx.Module):
     """The box $\\{w : \\mathrm{low} \\le w \\le \\mathrm{high}\\}$ of initial exosystem
     states, sampled uniformly.

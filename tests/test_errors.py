@@ -383,6 +383,8 @@ CASES = [
     ("stationary_covariance unstable", lambda: nx.stationary_covariance(UNSTABLE3, AGENTS1, None, nx.Noise(gradient=0.1), x_star=-X3), ValueError, r"`stationary_covariance`: the closed loop does not converge .* there is no stationary covariance", C),
     ("frequency_response unstable", lambda: nx.frequency_response(UNSTABLE3, AGENTS1, None, [0.0, 1.0], x_star=-X3), ValueError, r"`frequency_response`: the closed loop does not converge .* there is no steady-state response", C),
     ("transient_mean_square t < 0", _transient_before_the_start, ValueError, "`ts` must be >= 0, got -1: the times count from the deterministic start", C),
+    ("exact_loss graph disconnected", lambda: nx.exact_loss(GAME3, AGENTS1, disconnected()), ValueError, "`graph` is disconnected", S),
+    ("QuadraticLoss expectation W shape", lambda: nx.exact_loss(GAME3, AGENTS1, x0=X3).expectation(nx.Box(np.zeros(2), np.ones(2))), ValueError, r"`W`: its `low` of shape \(2,\) does not broadcast to the exosystem-state shape \(N, q\) = \(3, 1\)", C),
     # scenarios
     ("scenario name", lambda: nx.scenarios.get("osnr"), ValueError, "Unknown scenario 'osnr'", S),
     ("scenario sensor order", lambda: nx.scenarios.sensor_network(order=3), ValueError, "`order` must be 1", S),
