@@ -83,6 +83,22 @@ def nonnegative_float(text: str) -> float:
     return value
 
 
+# `nejax.montecarlo(accuracy=...)`'s range (`nejax._montecarlo._accuracy`; the suite
+# checks that the two agree).
+ACCURACY_RANGE = (1e-10, 1e-1)
+
+
+def accuracy_target(text: str) -> float:
+    value = _number(text)
+    low, high = ACCURACY_RANGE
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(
+            f"must lie in [{low:g}, {high:g}], got {text} (an error of the outputs; "
+            "its reference solve runs 1000x tighter)"
+        )
+    return value
+
+
 def integer(minimum: int) -> Callable[[str], int]:
     def parse(text: str) -> int:
         try:
@@ -209,10 +225,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--accuracy",
-        type=positive_float,
+        type=accuracy_target,
         default=None,
-        help="choose the tolerance for this error of the outputs (a pilot on the first "
-        "chunk; default: the scenario's rtol and atol)",
+        help="choose the tolerance for this error of the outputs, in [1e-10, 0.1] (a pilot "
+        "on the first chunk; default: the scenario's rtol and atol)",
     )
     p.add_argument(
         "--chunk-size",

@@ -441,6 +441,8 @@ CLI_CASES = [
     (["montecarlo", "no_such_scenario"], "montecarlo", "invalid choice: 'no_such_scenario'"),
     (["montecarlo", "osnr_full", "--method", "rk4"], "montecarlo", "argument --method: invalid choice"),
     (["montecarlo", "osnr_full", "--dt", "0"], "montecarlo", "argument --dt: must be > 0, got 0"),
+    (["montecarlo", "osnr_full", "--accuracy", "1.0"], "montecarlo", "argument --accuracy: must lie in [1e-10, 0.1], got 1.0"),
+    (["montecarlo", "osnr_full", "--accuracy", "0"], "montecarlo", "argument --accuracy: must lie in [1e-10, 0.1], got 0"),
     (["tune", "no_such_scenario"], "tune", "invalid choice: 'no_such_scenario'"),
     (["tune", "osnr_full", "--batch-size", "0"], "tune", "argument --batch-size: must be an integer >= 1, got 0"),
     (["tune", "osnr_full", "--lr", "-1"], "tune", "argument --lr: must be > 0"),
@@ -472,6 +474,20 @@ def test_cli_output_folders_are_checked_before_the_run(name, tmp_path, capsys):
         _cli.main(argv)
     assert exit.value.code == 2
     assert f"argument --{name}: " in capsys.readouterr().err
+
+
+def test_cli_accuracy_range_is_the_library_one():
+    from nejax import _montecarlo
+
+    low, high = _cli.ACCURACY_RANGE
+    for value in (low, high):
+        assert _cli.accuracy_target(repr(value)) == value
+        assert _montecarlo._accuracy(value, None, None, None) == value
+    for value in (0.99 * low, 1.01 * high):
+        with pytest.raises(ValueError, match="`accuracy` must lie in"):
+            _montecarlo._accuracy(value, None, None, None)
+        with pytest.raises(Exception, match="must lie in"):
+            _cli.accuracy_target(repr(value))
 
 
 def test_cli_checks_arguments_before_importing_jax():
