@@ -1,16 +1,21 @@
 """Throughput of `montecarlo(method="batched")` against the chunk size, on one core.
 
     python benchmarks/chunk_size.py [--n 1024] [--sizes 16 32 64 128 256 1024] [--cores 1]
+        [--json out.json]
 
 The sensor network (order 1, partial information, t1 = 40) and OSNR (full information,
 t1 = 10), Tsit5 at rtol = atol = 1e-6, w(0) uniform in the box of +-20 % around the
 scenario's w(0), the same draws for every size; each size compiled once (a warm-up
-run), then the median of `--repeats` end-to-end calls. Prints a Markdown table.
+run), then the median of `--repeats` end-to-end calls. Prints a Markdown table and,
+with `--json`, writes the throughputs, the command and the machine's load there.
 """
 
 import argparse
+import json
 import os
+from pathlib import Path
 import statistics
+import sys
 import time
 
 from _pin import pin_to_cores
@@ -22,6 +27,7 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[16, 32, 64, 128, 256, 1024])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--cores", default="1")
+    parser.add_argument("--json", default=None, help="also write the throughputs here")
     args = parser.parse_args()
     cores = pin_to_cores(args.cores)  # before jax starts its threads
     import jax
@@ -35,7 +41,8 @@ def main() -> None:
         "sensor, order 1, partial (t1 = 40)": ("sensor_velocity_partial", 40.0),
         "OSNR, full (t1 = 10)": ("osnr_full", 10.0),
     }
-    print(f"cores {cores}, n = {args.n}, load before {os.getloadavg()[0]:.2f}")
+    load_before = os.getloadavg()
+    print(f"cores {cores}, n = {args.n}, load before {load_before[0]:.2f}")
     rows = {}
     for label, (name, t1) in problems.items():
         sc = nx.scenarios.get(name)
@@ -57,11 +64,21 @@ def main() -> None:
                 times.append(time.perf_counter() - t)
             rows[label, size] = args.n / statistics.median(times)
             print(f"  {label} chunk {size}: {rows[label, size]:.0f} traj/s", flush=True)
-    print(f"load after {os.getloadavg()[0]:.2f}\n")
+    load_after = os.getloadavg()
+    print(f"load after {load_after[0]:.2f}\n")
     print("| problem | " + " | ".join(f"chunk {s}" for s in args.sizes) + " |")
     print("|---|" + "---:|" * len(args.sizes))
     for label in problems:
         print(f"| {label} | " + " | ".join(f"{rows[label, s]:.0f}" for s in args.sizes) + " |")
+    if args.json:
+        throughput = {
+            label: {str(s): rows[label, s] for s in args.sizes} for label in problems
+        }
+        Path(args.json).write_text(json.dumps(dict(
+            command="python " + " ".join(sys.argv), cores=cores, n=args.n,
+            repeats=args.repeats, unit="traj/s", throughput=throughput,
+            load=[load_before, load_after],
+        ), indent=1))
 
 
 if __name__ == "__main__":

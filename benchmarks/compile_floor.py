@@ -2,10 +2,15 @@
 scalar ODE dy/dt = -y with what `nejax.simulate` uses (Tsit5, a PID controller, 201
 save times), without and with a boolean event. Median of `--repeats` processes.
 
-    python benchmarks/compile_floor.py [--repeats 3]
+    python benchmarks/compile_floor.py [--repeats 3] [--json out.json]
+
+With `--json`, writes every process's timings, their medians and the machine's load.
 """
 
 import argparse
+import json
+import os
+from pathlib import Path
 import statistics
 import subprocess
 import sys
@@ -44,7 +49,9 @@ print(imported, plain, first_call(stop))
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--json", default=None, help="also write the timings here")
     args = parser.parse_args()
+    load_before = os.getloadavg()
     runs = []
     for _ in range(args.repeats):
         out = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True)
@@ -55,6 +62,13 @@ def main() -> None:
         f"PID, 201 saves) {plain:.2f} s; with a boolean event {event:.2f} s "
         f"(median of {args.repeats} processes)"
     )
+    if args.json:
+        Path(args.json).write_text(json.dumps(dict(
+            command="python " + " ".join(sys.argv),
+            columns=["import jax + diffrax", "first solve", "first solve with an event"],
+            runs=runs, median=dict(import_s=imported, plain_s=plain, event_s=event),
+            load=[load_before, os.getloadavg()],
+        ), indent=1))
 
 
 if __name__ == "__main__":
