@@ -182,25 +182,24 @@ def scalar_game(a):
 
 def test_ornstein_uhlenbeck_closed_forms():
     # Order 1, no internal model: dx_i = -(a_i x_i + 1) dt - dG_i + dA_i with the
-    # gradient noise G and the actuation noise A. Agent i is an OU process; with the
-    # covariance rate R of the total noise, E[(x - x*)(x - x*)^T] = R_ij / (a_i + a_j)
-    # and, from a deterministic start, agent i's variance is R_ii (1 - e^{-2 a_i t}) /
-    # (2 a_i).
+    # gradient noise G and the actuation noise A, independent. Agent i is an OU
+    # process; with the covariance rate R of the total noise,
+    # E[(x - x*)(x - x*)^T] = R_ij / (a_i + a_j), and from a deterministic start agent
+    # i's variance is R_ii (1 - e^{-2 a_i t}) / (2 a_i). A matrix M on the gradient
+    # (M dW: rate M M^T, correlating the agents; not M^T M) and one intensity per agent
+    # on the actuation (rate diag(s^2)); scalars are pinned below.
     a = np.array([1.5, 0.5])
-    x_star = -1.0 / a[:, None]
-    game, agents = scalar_game(a), nx.Agents(order=1)
-    # A scalar gradient intensity and one per agent on the actuation.
-    noise = nx.Noise(gradient=0.3, actuation=[0.2, 0.4])
-    cov = nx.stationary_covariance(game, agents, None, noise, x_star=x_star)
-    rate = np.diag(0.3**2 + np.array([0.2, 0.4]) ** 2)
-    np.testing.assert_allclose(np.asarray(cov.ne_covariance), rate / (a[:, None] + a), rtol=1e-10, atol=1e-14)
+    M = np.array([[0.3, -0.1, 0.2], [0.1, 0.4, 0.0]])
+    s_a = np.array([0.2, 0.4])
+    cov = nx.stationary_covariance(
+        scalar_game(a), nx.Agents(order=1), None, nx.Noise(gradient=M, actuation=s_a),
+        x_star=-1.0 / a[:, None],
+    )
+    rate = M @ M.T + np.diag(s_a**2)
+    np.testing.assert_allclose(np.asarray(cov.ne_covariance), rate / (a[:, None] + a), rtol=1e-10)
     ts = np.array([0.0, 0.3, 2.0])
     want = np.sum(np.diag(rate)[:, None] * (1 - np.exp(-2 * a[:, None] * ts)) / (2 * a[:, None]), 0)
     np.testing.assert_allclose(np.asarray(cov.transient_mean_square(ts)), want, rtol=1e-10, atol=1e-14)
-    # A matrix: M dW with covariance rate M M^T (correlated agents), not M^T M.
-    M = np.array([[0.3, -0.1, 0.2], [0.1, 0.4, 0.0]])
-    cov = nx.stationary_covariance(game, agents, None, nx.Noise(gradient=M), x_star=x_star)
-    np.testing.assert_allclose(np.asarray(cov.ne_covariance), M @ M.T / (a[:, None] + a), rtol=1e-10)
 
 
 def test_an_unstable_loop_is_flagged_under_jit():
