@@ -80,6 +80,14 @@ def disconnected(n=3):
 
 
 SPLIT_BATCH = nx.Graph.stack([RING3, disconnected()])
+# F(x) = -(2 I + 0.5) x + 1: x' = -F(x) runs away from the NE.
+UNSTABLE3 = quadratic_game(-(2.0 * np.eye(3) + 0.5), np.ones(3))
+PGAME3 = nx.Game(lambda i, x, p: x[i, 0] ** 2 + p["a"][i] * x[i, 0], num_agents=3, params={"a": np.ones(3)})
+
+
+def _transient_before_the_start():
+    cov = nx.stationary_covariance(GAME3, AGENTS1, None, nx.Noise(gradient=0.1), x_star=X3)
+    return cov.transient_mean_square([-1.0, 1.0])
 
 
 def _growing_graph_batches():
@@ -326,6 +334,9 @@ CASES = [
     ("Noise inf matrix", lambda: nx.Noise(gradient=np.full((3, 3), np.inf)), ValueError, r"Noise: `gradient` holds NaN or inf", S),
     ("Noise boolean", lambda: nx.Noise(gradient=True), TypeError, r"Noise: `gradient` must be a non-negative number", S),
     ("Noise 3-d", lambda: nx.Noise(gradient=np.ones((3, 3, 1))), ValueError, "must be a scalar, one value per agent", S),
+    ("Noise no channel", lambda: nx.Noise(), ValueError, "Noise: no channel is set; pass an intensity for at least one", S),
+    ("Noise all zero", lambda: nx.Noise(gradient=0.0), ValueError, r"Noise: every intensity given \(`gradient`\) is zero: that is the noise-free loop. Use `noise=None`", S),
+    ("Noise all zero arrays", lambda: nx.Noise(gradient=np.zeros((3, 2)), actuation=[0.0, 0.0, 0.0]), ValueError, r"every intensity given \(`gradient`, `actuation`\) is zero", S),
     ("simulate noise type", lambda: simulate(noise=0.1, key=KEY), TypeError, "`noise` must be a `nejax.Noise`", S),
     ("simulate noise per agent", lambda: simulate(noise=nx.Noise(gradient=[0.1, 0.2]), key=KEY), ValueError, "`noise.gradient` as a 1-d array holds one intensity per agent: it needs 3", S),
     ("simulate noise matrix", lambda: simulate(noise=nx.Noise(actuation=np.eye(2)), key=KEY), ValueError, r"`noise.actuation` as a matrix .* shape \(3, k\)", S),
@@ -359,6 +370,8 @@ CASES = [
     ("montecarlo dt linear", lambda: montecarlo(dt=0.1, method="linear"), ValueError, "`method='linear'` is exact and has no step", S),
     ("montecarlo dt with noise", lambda: montecarlo(dt=0.1, noise=nx.Noise(gradient=0.1)), ValueError, "takes its step from `dt0`", S),
     ("montecarlo dt max_steps", lambda: montecarlo(dt=1e-3, max_steps=10), ValueError, r"`dt`=0.001 needs 1000 steps to reach `t1`=1, more than `max_steps`=10", S),
+    ("montecarlo dt > t1", lambda: montecarlo(dt=2.0), ValueError, r"`dt`=2 is longer than the horizon `t1`=1: the solve would take a single step", S),
+    ("montecarlo params empty", lambda: montecarlo(game=PGAME3, params={"a": np.zeros((0, 3))}, x_star=None), ValueError, "`params` holds no parameter set", S),
     ("montecarlo noise dt0 0", lambda: montecarlo(noise=nx.Noise(gradient=0.1), dt0=0.0), ValueError, "`dt0` must be > 0", S),
     ("montecarlo plant W shape", lambda: montecarlo(plant_disturbance=nx.disturbance.sinusoid(1.0), W=nx.Box(np.zeros((3, 3)), np.ones((3, 3)))), ValueError, r"does not broadcast to the exosystem-state shape \(N, q\) = \(3, 2\)", S),
     ("montecarlo plant d(t) with W", lambda: montecarlo(plant_disturbance=lambda t: jnp.zeros(3)), ValueError, "`W`: a callable `plant_disturbance` d\\(t\\) has no exosystem state", S),
@@ -367,6 +380,11 @@ CASES = [
     ("stationary_covariance communication", lambda: nx.stationary_covariance(GAME3, AGENTS1, None, nx.Noise(communication=0.1)), ValueError, "communication noise acts on the estimates", S),
     ("frequency_response omegas < 0", lambda: nx.frequency_response(GAME3, AGENTS1, None, [-1.0]), ValueError, "`omegas` must be >= 0", S),
     ("frequency_response omegas empty", lambda: nx.frequency_response(GAME3, AGENTS1, None, []), ValueError, "`omegas` is empty", S),
+    ("stationary_covariance unstable", lambda: nx.stationary_covariance(UNSTABLE3, AGENTS1, None, nx.Noise(gradient=0.1), x_star=-X3), ValueError, r"`stationary_covariance`: the closed loop does not converge .* there is no stationary covariance", C),
+    ("frequency_response unstable", lambda: nx.frequency_response(UNSTABLE3, AGENTS1, None, [0.0, 1.0], x_star=-X3), ValueError, r"`frequency_response`: the closed loop does not converge .* there is no steady-state response", C),
+    ("transient_mean_square t < 0", _transient_before_the_start, ValueError, "`ts` must be >= 0, got -1: the times count from the deterministic start", C),
+    ("exact_loss graph disconnected", lambda: nx.exact_loss(GAME3, AGENTS1, disconnected()), ValueError, "`graph` is disconnected", S),
+    ("QuadraticLoss expectation W shape", lambda: nx.exact_loss(GAME3, AGENTS1, x0=X3).expectation(nx.Box(np.zeros(2), np.ones(2))), ValueError, r"`W`: its `low` of shape \(2,\) does not broadcast to the exosystem-state shape \(N, q\) = \(3, 1\)", C),
     # scenarios
     ("scenario name", lambda: nx.scenarios.get("osnr"), ValueError, "Unknown scenario 'osnr'", S),
     ("scenario sensor order", lambda: nx.scenarios.sensor_network(order=3), ValueError, "`order` must be 1", S),
@@ -423,6 +441,8 @@ CLI_CASES = [
     (["montecarlo", "no_such_scenario"], "montecarlo", "invalid choice: 'no_such_scenario'"),
     (["montecarlo", "osnr_full", "--method", "rk4"], "montecarlo", "argument --method: invalid choice"),
     (["montecarlo", "osnr_full", "--dt", "0"], "montecarlo", "argument --dt: must be > 0, got 0"),
+    (["montecarlo", "osnr_full", "--accuracy", "1.0"], "montecarlo", "argument --accuracy: must lie in [1e-10, 0.1], got 1.0"),
+    (["montecarlo", "osnr_full", "--accuracy", "0"], "montecarlo", "argument --accuracy: must lie in [1e-10, 0.1], got 0"),
     (["tune", "no_such_scenario"], "tune", "invalid choice: 'no_such_scenario'"),
     (["tune", "osnr_full", "--batch-size", "0"], "tune", "argument --batch-size: must be an integer >= 1, got 0"),
     (["tune", "osnr_full", "--lr", "-1"], "tune", "argument --lr: must be > 0"),
@@ -454,6 +474,20 @@ def test_cli_output_folders_are_checked_before_the_run(name, tmp_path, capsys):
         _cli.main(argv)
     assert exit.value.code == 2
     assert f"argument --{name}: " in capsys.readouterr().err
+
+
+def test_cli_accuracy_range_is_the_library_one():
+    from nejax import _montecarlo
+
+    low, high = _cli.ACCURACY_RANGE
+    for value in (low, high):
+        assert _cli.accuracy_target(repr(value)) == value
+        assert _montecarlo._accuracy(value, None, None, None) == value
+    for value in (0.99 * low, 1.01 * high):
+        with pytest.raises(ValueError, match="`accuracy` must lie in"):
+            _montecarlo._accuracy(value, None, None, None)
+        with pytest.raises(Exception, match="must lie in"):
+            _cli.accuracy_target(repr(value))
 
 
 def test_cli_checks_arguments_before_importing_jax():
