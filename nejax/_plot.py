@@ -12,7 +12,7 @@ PNG (200 dpi) and PDF.
 from collections.abc import Mapping, Sequence
 import os
 from pathlib import Path
-from typing import Optional, Union
+from typing import Any, NamedTuple, Optional, Union
 
 import numpy as np
 
@@ -23,10 +23,13 @@ from ._solution import Solution
 # Okabe & Ito's palette, without yellow (too pale on white) and black (kept for x*).
 PALETTE = ("#E69F00", "#56B4E9", "#009E73", "#0072B2", "#D55E00", "#CC79A7", "#999999")
 MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*", "h", "<")
+# The disturbance-free reference is a wide pale line drawn underneath, the
+# internal-model agents a dashed line on top: where the two coincide (after the
+# transient) both stay visible.
 SCHEME_STYLES = {
-    "disturbance_free": dict(linestyle="-", linewidth=1.3),
-    "gradient_play": dict(linestyle=":", linewidth=1.8),
-    "internal_model": dict(linestyle="--", linewidth=1.4),
+    "disturbance_free": dict(linestyle="-", linewidth=3.2, alpha=0.45, zorder=1),
+    "gradient_play": dict(linestyle=":", linewidth=1.8, zorder=2),
+    "internal_model": dict(linestyle="--", linewidth=1.4, zorder=3),
 }
 SCHEME_LABELS = {
     "disturbance_free": "gradient play, $d = 0$",
@@ -74,19 +77,75 @@ def _split_time(t_end: float, split_at: Optional[float]) -> Optional[float]:
     return 10.0 if t_end > 40.0 else None
 
 
+# How the figures label the scenarios' time: the sensor network runs in seconds, the
+# OSNR game in units of 100 µs (`nejax.scenarios.osnr`: omega_i = 2 pi i is
+# f_i = 10 i kHz), drawn in ms.
+TIME_AXES = {"sensor": ("s", 1.0), "osnr": ("ms", 0.1)}
+
+
+def time_axis(scenario: str) -> tuple[str, float]:
+    """`(unit, scale)` of scenario `scenario`'s time axis in a figure: plot
+    `scale * t` and label it in `unit` (`("ms", 0.1)` for the OSNR scenarios, whose
+    time unit is 100 µs; `("s", 1.0)` for the sensor network)."""
+    for prefix, axis in TIME_AXES.items():
+        if scenario.startswith(prefix):
+            return axis
+    return ("", 1.0)
+
+
+# Curves of two schemes closer than this share of the panel's height are drawn once.
+COINCIDE = 1e-3
+COINCIDE_STYLE = dict(linestyle="-", linewidth=1.3, zorder=2)
+
+
+def _coordinate_note(solutions: Mapping[str, Solution], k: int, unit: str) -> str:
+    """What acts on coordinate `k`: "undisturbed, $d_{i,k} = 0$" (in every run),
+    "disturbed, $d_{i,k} = 0.5$ m/s for every robot (in the disturbed runs)" (one
+    constant, every agent, every run that has a disturbance), or "disturbed"."""
+    disturbed = [
+        np.asarray(sol.disturbance)
+        for sol in solutions.values()
+        if np.any(np.asarray(sol.disturbance))
+    ]
+    d = np.concatenate([dist[..., k].reshape(-1) for dist in disturbed] or [np.zeros(1)])
+    if not np.any(d):
+        return rf"undisturbed, $d_{{i,{k + 1}}} = 0$"
+    if np.ptp(d) == 0:
+        value = rf"$d_{{i,{k + 1}}} = {float(d[0]):g}$" + (f" {unit}" if unit else "")
+        return f"disturbed, {value} for every robot (in the disturbed runs)"
+    return "disturbed"
+
+
+def _largest_difference(data: Mapping[str, tuple], k: int) -> Optional[float]:
+    """The largest difference in coordinate `k` between the first scheme's actions and
+    any other's, or `None` (one scheme, or schemes saved at different times)."""
+    (ts0, x0), *rest = data.values()
+    if not rest or any(ts.shape != ts0.shape or not np.array_equal(ts, ts0) for ts, _ in rest):
+        return None
+    return max(float(np.max(np.abs(x[..., k] - x0[..., k]))) for _, x in rest)
+
+
 def plot_sensor(
     solutions: Mapping[str, Solution],
     *,
     title: Optional[str] = None,
     split_at: Optional[float] = None,
+    disturbance_unit: str = "",
 ):
     """Robot positions over time, one row per coordinate, for several schemes.
 
     Line style per scheme, colour and marker per robot (markers are staggered, so that
     robots whose curves coincide, like robots 1 and 4 in the first coordinate of the
     paper's set-up, both stay visible); stars at the final time mark the Nash
-    equilibrium. A run longer than 40 time units gets a split time axis: the
-    transient up to `split_at` (default 10) on the left, the rest on the right.
+    equilibrium. The disturbance-free run is a wide pale line underneath, so that the
+    dashed internal-model curves stay visible where they reach it. Each row says
+    whether the disturbance acts on its coordinate (from `Solution.disturbance`).
+    Where every scheme's curves agree to within 1/1000 of the panel's height (the
+    paper's disturbance acts on the first coordinate only, so the second one is the
+    same under every scheme) they are drawn once, and the row says so with the
+    largest difference measured. A run longer than 40 time units gets a split time
+    axis: the transient up to `split_at` (default 10) on the left, the rest on the
+    right, on its own vertical scale (where the schemes settle).
 
     **Arguments:**
 
@@ -94,6 +153,8 @@ def plot_sensor(
       `nejax.scenarios.SCHEMES`).
     - `title`: the figure title.
     - `split_at`: where to split the time axis (`None`: automatic).
+    - `disturbance_unit`: the disturbance's unit in the row titles (`"m/s"` for
+      velocity-actuated robots, `"m/s$^2$"` for force-actuated ones).
 
     **Returns:** a `matplotlib.figure.Figure`.
     """
@@ -103,22 +164,43 @@ def plot_sensor(
     colors = agent_colors(n_agents)
     t_end = float(np.asarray(first.ts)[-1])
     split = _split_time(t_end, split_at)
-    fig = _figure(11.0, 6.0)
+    fig = _figure(12.0, 6.6)
+    # Plots on the left, legends in a column of their own on the right (a figure-level
+    # legend would overlap the title: the layout engine does not place it around
+    # subfigures).
+    plots, side = fig.subfigures(1, 2, width_ratios=[4.0, 1.0])
+    rows = plots.subfigures(2, 1)
     columns = 2 if split else 1
-    axes = fig.subplots(
-        2,
-        columns,
-        squeeze=False,
-        sharey="row",
-        gridspec_kw=dict(width_ratios=[1.3, 1.0] if split else [1.0]),
-    )
     spans = [(0.0, split), (split, t_end)] if split else [(0.0, t_end)]
+    data = {s: (np.asarray(sol.ts), np.asarray(sol.actions)) for s, sol in solutions.items()}
+    coincided = False
     for k in range(2):
+        # The right panel of a split axis has its own scale: it shows where the
+        # schemes settle (the offset of gradient play), which the transient's range
+        # would squeeze.
+        axes = rows[k].subplots(
+            1,
+            columns,
+            squeeze=False,
+            gridspec_kw=dict(width_ratios=[1.3, 1.0] if split else [1.0]),
+        )[0]
+        note = _coordinate_note(solutions, k, disturbance_unit)
+        drawn = dict(data)
+        gap = _largest_difference(data, k)
+        if gap is not None:
+            values = np.concatenate([x[..., k].ravel() for _, x in data.values()])
+            if gap <= COINCIDE * max(float(np.ptp(values)), np.finfo(float).tiny):
+                note += (
+                    f"; the schemes coincide (largest difference {gap:.1e} m): "
+                    "drawn once, solid"
+                )
+                drawn = {"coincide": next(iter(data.values()))}
+                coincided = True
         for c, (lo, hi) in enumerate(spans):
-            ax = axes[k, c]
-            for scheme, sol in solutions.items():
-                ts, x = np.asarray(sol.ts), np.asarray(sol.actions)
+            ax = axes[c]
+            for scheme, (ts, x) in drawn.items():
                 keep = (ts >= lo) & (ts <= hi)
+                style = COINCIDE_STYLE if scheme == "coincide" else SCHEME_STYLES.get(scheme, {})
                 for i in range(n_agents):
                     ax.plot(
                         ts[keep],
@@ -130,7 +212,7 @@ def plot_sensor(
                         # coinciding curves show every robot's markers.
                         markevery=(0.12 * (i + 0.5) / n_agents, 0.12),
                         markerfacecolor="none" if scheme == "gradient_play" else colors[i],
-                        **SCHEME_STYLES.get(scheme, {}),
+                        **style,
                     )
             if c == columns - 1:
                 ax.scatter(
@@ -145,19 +227,28 @@ def plot_sensor(
                 )
             ax.set_xlim(lo, hi)
             ax.grid(alpha=0.3)
+            if split:
+                span = (
+                    rf"transient, $0 \leq t \leq {split:g}$ s"
+                    if c == 0
+                    else rf"${split:g} \leq t \leq {t_end:g}$ s"
+                )
+                ax.set_title(span, fontsize=9, loc="right")
             if k == 1:
                 ax.set_xlabel(r"time $t$ (s)")
-        axes[k, 0].set_ylabel(rf"position $x_{{i,{k + 1}}}$ (m)")
-    if split:
-        axes[0, 0].set_title(rf"transient, $0 \leq t \leq {split:g}$ s", fontsize=10)
-        axes[0, 1].set_title(rf"${split:g} \leq t \leq {t_end:g}$ s", fontsize=10)
-    _scheme_and_agent_legends(fig, list(solutions), colors, "robot")
+        axes[0].set_ylabel(rf"position $x_{{i,{k + 1}}}$ (m)")
+        rows[k].suptitle(
+            f"coordinate {k + 1}: {note}", x=0.01, ha="left", fontsize=10
+        )
+    _scheme_and_agent_legends(side, list(solutions), colors, "robot", coincided)
     if title:
-        fig.suptitle(title)
+        plots.suptitle(title)
     return fig
 
 
-def _scheme_and_agent_legends(fig, schemes: Sequence[str], colors, who: str) -> None:
+def _scheme_and_agent_legends(
+    fig, schemes: Sequence[str], colors, who: str, coincided: bool = False
+) -> None:
     from matplotlib.lines import Line2D
 
     scheme_handles = [
@@ -166,6 +257,11 @@ def _scheme_and_agent_legends(fig, schemes: Sequence[str], colors, who: str) -> 
         )
         for s in schemes
     ]
+    if coincided:
+        scheme_handles.append(
+            Line2D([], [], color="0.2", label="every scheme, where they coincide",
+                   **COINCIDE_STYLE)
+        )
     scheme_handles.append(
         Line2D(
             [], [], marker="*", linestyle="none", markerfacecolor="0.6",
@@ -181,12 +277,12 @@ def _scheme_and_agent_legends(fig, schemes: Sequence[str], colors, who: str) -> 
     ]
     first = fig.legend(
         handles=scheme_handles, title="scheme", fontsize=8, title_fontsize=9,
-        loc="outside right upper",
+        loc="upper right",
     )
     fig.add_artist(first)
     fig.legend(
         handles=agent_handles, title=f"{who}s", fontsize=8, title_fontsize=9,
-        loc="outside right lower",
+        loc="lower right",
     )
 
 
@@ -207,6 +303,11 @@ def rolling_envelope(values: np.ndarray, window: int) -> tuple[np.ndarray, np.nd
     return low, mean, high
 
 
+# A scheme whose OSNR still swings by more than this (dB) over the last window is
+# drawn as a band; one that has settled as its raw curve.
+FLUCTUATING_DB = 0.01
+
+
 def plot_osnr(
     solutions: Mapping[str, Solution],
     n0,
@@ -214,15 +315,20 @@ def plot_osnr(
     *,
     time_unit_ms: float = 0.1,
     window: float = 1.0,
+    rest_point=None,
+    rest_label: str = r"OSNR at $\bar x$, where $F(\bar x)$ = mean of $d$",
     title: Optional[str] = None,
 ):
     """Every channel's OSNR (dB) over time, one small panel per channel, the schemes
     overlaid and the Nash equilibrium's OSNR as a black line.
 
-    The pilot tones make gradient play oscillate faster than a page can show, so each
-    scheme is drawn as the band between the minimum and the maximum over a trailing
-    window of `window` time units (one period of the slowest tone by default) and the
-    window mean; a converged scheme's band collapses onto its line.
+    The pilot tones make gradient play oscillate faster than a page can show, so a
+    scheme that keeps fluctuating (by more than 0.01 dB over the last window) is drawn
+    as the band between the minimum and the maximum over a trailing window of
+    `window` time units (one period of the slowest tone by default) and the window
+    mean. A scheme that settles (the internal-model agents) is drawn as its raw
+    curve, so that its transient keeps its shape. The legend lists exactly what is
+    drawn.
 
     **Arguments:**
 
@@ -231,6 +337,10 @@ def plot_osnr(
       (n_i^0 + \\sum_{j \\neq i} \\Gamma_{ij} x_j)$).
     - `time_unit_ms`: the simulation time unit in ms (0.1: 100 µs).
     - `window`: the envelope window, in simulation time units.
+    - `rest_point`: optional powers, shape `(N,)` or `(N, 1)`, whose OSNR is drawn
+      as a grey line: e.g. where gradient play rests under the disturbance's mean
+      alone, $F(\\bar x) = \\bar d$ (`nejax reproduce` draws it).
+    - `rest_label`: the legend entry of that line.
     - `title`: the figure title.
 
     **Returns:** a `matplotlib.figure.Figure`.
@@ -240,45 +350,160 @@ def plot_osnr(
 
     from ._scenarios import osnr_ratio
 
+    def decibel(x):
+        return 10 * np.log10(np.asarray(osnr_ratio(np.asarray(x), n0, Gamma)))
+
     first = next(iter(solutions.values()))
     n_agents = np.asarray(first.x_star).shape[0]
-    ne_db = 10 * np.log10(np.asarray(osnr_ratio(np.asarray(first.x_star)[:, 0], n0, Gamma)))
+    ne_db = decibel(np.asarray(first.x_star)[:, 0])
+    rest_db = None if rest_point is None else decibel(np.asarray(rest_point).reshape(-1))
+    curves = {}
+    for scheme, sol in solutions.items():
+        ts = np.asarray(sol.ts)
+        step = float(ts[1] - ts[0]) if ts.shape[0] > 1 else 1.0
+        samples = max(1, int(round(window / step)))
+        db = decibel(np.asarray(sol.actions)[..., 0])
+        swing = float(np.max(np.ptp(db[-samples:], axis=0)))
+        band = rolling_envelope(db, samples) if swing > FLUCTUATING_DB else None
+        curves[scheme] = (ts * time_unit_ms, db, band)
     rows = 2 if n_agents > 4 else 1
     cols = -(-n_agents // rows)
-    fig = _figure(2.3 * cols + 1.8, 2.2 * rows + 0.8)
+    fig = _figure(2.3 * cols + 2.6, 2.2 * rows + 0.8)
     axes = np.atleast_2d(fig.subplots(rows, cols, sharex=True, squeeze=False))
     for i in range(rows * cols):
         ax = axes.flat[i]
         if i >= n_agents:
             ax.set_visible(False)
             continue
-        for scheme, sol in solutions.items():
-            ts = np.asarray(sol.ts)
-            step = float(ts[1] - ts[0]) if ts.shape[0] > 1 else 1.0
-            db = 10 * np.log10(np.asarray(osnr_ratio(np.asarray(sol.actions)[..., 0], n0, Gamma)))
-            low, mean, high = rolling_envelope(db[:, i], int(round(window / step)))
+        for scheme, (t_ms, db, band) in curves.items():
             color = SCHEME_COLORS.get(scheme, "0.4")
-            t_ms = ts * time_unit_ms
-            ax.fill_between(t_ms, low, high, color=color, alpha=0.25, linewidth=0)
-            ax.plot(t_ms, mean, color=color, **SCHEME_STYLES.get(scheme, {}))
-        ax.axhline(ne_db[i], color="k", linewidth=0.9)
+            style = SCHEME_STYLES.get(scheme, {})
+            if band is None:
+                ax.plot(t_ms, db[:, i], color=color, **style)
+            else:
+                low, mean, high = band
+                ax.fill_between(t_ms, low[:, i], high[:, i], color=color, alpha=0.25,
+                                linewidth=0, zorder=0)
+                ax.plot(t_ms, mean[:, i], color=color, **style)
+        ax.axhline(ne_db[i], color="k", linewidth=0.9, zorder=4)
+        if rest_db is not None:
+            ax.axhline(rest_db[i], color="0.45", linewidth=0.9, linestyle="-.", zorder=4)
         ax.set_title(f"channel {i + 1}", fontsize=9)
         ax.grid(alpha=0.3)
         if i % cols == 0:
             ax.set_ylabel(r"$\mathrm{OSNR}_i$ (dB)")
-        if i // cols == rows - 1:
+        if i // cols == rows - 1 or i + cols >= n_agents:
             ax.set_xlabel(r"time $t$ (ms)")
     handles = []
-    for scheme in solutions:
+    span = f"{window * time_unit_ms:g} ms"
+    for scheme, (_, _, band) in curves.items():
         color = SCHEME_COLORS.get(scheme, "0.4")
-        handles.append(
-            Line2D([], [], color=color, label=SCHEME_LABELS.get(scheme, scheme),
-                   **SCHEME_STYLES.get(scheme, {}))
-        )
-        handles.append(
-            Patch(color=color, alpha=0.25, label=f"min-max over {window * time_unit_ms:g} ms")
-        )
+        label = SCHEME_LABELS.get(scheme, scheme)
+        style = SCHEME_STYLES.get(scheme, {})
+        if band is None:
+            handles.append(Line2D([], [], color=color, label=label, **style))
+        else:
+            handles.append(
+                Line2D([], [], color=color, label=f"{label}:\nmean over {span}", **style)
+            )
+            handles.append(
+                Patch(color=color, alpha=0.25, linewidth=0,
+                      label=f"{label}:\nmin-max over {span}")
+            )
     handles.append(Line2D([], [], color="k", linewidth=0.9, label=r"OSNR at the NE $x^*$"))
+    if rest_db is not None:
+        handles.append(
+            Line2D([], [], color="0.45", linewidth=0.9, linestyle="-.", label=rest_label)
+        )
+    fig.legend(handles=handles, fontsize=8, loc="outside right upper")
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def log_limits(*arrays, quantile: float = 1e-3) -> Optional[tuple[float, float]]:
+    """Limits of a log axis chosen from the data: from half the `quantile` of the
+    positive finite values to twice the largest. Values below the round-off floor
+    (machine epsilon times the largest value; e.g. an error exactly 0 at $t = 0$
+    stored as 1e-300) do not count, nor, through the quantile, do isolated dips.
+    `None` when no value is positive and finite."""
+    values = np.concatenate([np.asarray(a, float).ravel() for a in arrays])
+    values = values[np.isfinite(values) & (values > 0)]
+    if values.size == 0:
+        return None
+    top = float(values.max())
+    values = values[values >= top * np.finfo(float).eps]
+    bottom = float(np.quantile(values, quantile, method="inverted_cdf"))
+    return bottom / 2, top * 2
+
+
+class ErrorPanel(NamedTuple):
+    """One panel of `plot_ne_errors`: `solutions` maps schemes to objects with `ts`
+    and `ne_error` (e.g. `Solution`s); times are multiplied by `time_scale` and
+    labelled in `time_unit`, the error in `error_unit`."""
+
+    title: str
+    solutions: Mapping[str, Any]
+    time_unit: str = ""
+    time_scale: float = 1.0
+    error_unit: str = ""
+
+
+def plot_ne_errors(
+    panels: Sequence[ErrorPanel],
+    *,
+    threshold: Optional[float] = None,
+    columns: int = 2,
+    title: Optional[str] = None,
+):
+    """The NE error $\\|x(t) - x^*\\|$ on a log axis, one panel per scenario, every
+    scheme in it (the line styles and colours of the other figures), with an optional
+    horizontal `threshold` (e.g. the tolerance a check uses). Each panel's vertical
+    limits come from its data (`log_limits`).
+
+    **Returns:** a `matplotlib.figure.Figure`.
+    """
+    from matplotlib.lines import Line2D
+
+    rows = -(-len(panels) // columns)
+    fig = _figure(4.4 * columns + 2.4, 2.7 * rows + 0.6)
+    axes = fig.subplots(rows, columns, squeeze=False)
+    schemes: list[str] = []
+    for ax, panel in zip(axes.flat, panels):
+        errors = []
+        for scheme, sol in panel.solutions.items():
+            if scheme not in schemes:
+                schemes.append(scheme)
+            ts = np.asarray(sol.ts) * panel.time_scale
+            err = np.asarray(sol.ne_error, float)
+            errors.append(err)
+            # Non-positive values (an error exactly 0) have no place on a log axis.
+            ax.plot(ts, np.where(err > 0, err, np.nan), color=SCHEME_COLORS.get(scheme, "0.4"),
+                    **SCHEME_STYLES.get(scheme, {}))
+        if threshold is not None:
+            ax.axhline(threshold, color="k", linewidth=0.8, linestyle="-.")
+        ax.set_yscale("log")
+        limits = log_limits(*errors, *([threshold] if threshold is not None else []))
+        if limits is not None:
+            ax.set_ylim(*limits)
+        ax.set_xlim(0.0, float(np.asarray(next(iter(panel.solutions.values())).ts)[-1])
+                    * panel.time_scale)
+        ax.grid(alpha=0.3, which="major")
+        ax.set_title(panel.title, fontsize=9)
+        unit = f" ({panel.time_unit})" if panel.time_unit else ""
+        ax.set_xlabel(f"time $t${unit}")
+        eunit = f" ({panel.error_unit})" if panel.error_unit else ""
+        ax.set_ylabel(f"$\\|x(t) - x^*\\|${eunit}")
+    for ax in list(axes.flat)[len(panels):]:
+        ax.set_visible(False)
+    handles = [
+        Line2D([], [], color=SCHEME_COLORS.get(s, "0.4"), label=SCHEME_LABELS.get(s, s),
+               **SCHEME_STYLES.get(s, {}))
+        for s in schemes
+    ]
+    if threshold is not None:
+        handles.append(Line2D([], [], color="k", linewidth=0.8, linestyle="-.",
+                              label=f"check threshold {threshold:g}"))
     fig.legend(handles=handles, fontsize=8, loc="outside right upper")
     if title:
         fig.suptitle(title)

@@ -5,6 +5,7 @@ import json
 import pathlib
 import sys
 import time
+from collections.abc import Sequence
 from typing import Any, Optional
 
 import numpy as np
@@ -23,13 +24,23 @@ FIGURE_TITLES = {
 
 # Each file and the figure(s) of the paper it stands for, with a caption.
 PAPER_FIGURES = {
+    "ne_error": ("not in the paper", "The NE error $\\|x(t) - x^*\\|$ (log scale) of "
+                 "every scheme in every scenario run, one panel each: the paper's claim "
+                 "as one number. The internal-model agents (dashed) go down to the "
+                 "solver's accuracy; disturbed gradient play (dotted) keeps its offset "
+                 "(sensor network) or its oscillation (OSNR). The dash-dot line is the "
+                 "threshold of the check 'reaches the NE'."),
     "osnr_full": ("Figs. 3 and 4", "OSNR of each channel under gradient play (GradDyn, "
                   "Fig. 3) and the internal-model agents (AgentFullInfo, Fig. 4), both "
-                  "disturbed by the pilot tones, full information."),
+                  "disturbed by the pilot tones, full information. Gradient play's mean "
+                  "sits above the NE: the grey dash-dot line is where it rests under the "
+                  "disturbance's constant part $P^0$ alone (see the scenario's section)."),
     "osnr_graph": ("Fig. 5", "The random communication graph $G_c$ of the OSNR game."),
     "osnr_partial": ("Figs. 6 and 7", "OSNR of each channel under Laplacian-based "
                      "gradient play (GradDynPartialInfo, Fig. 6) and the internal-model "
-                     "agents (AgentPartialInfo, Fig. 7) over $G_c$."),
+                     "agents (AgentPartialInfo, Fig. 7) over $G_c$. Grey dash-dot line: "
+                     "where gradient play rests under the disturbance's constant part "
+                     "$P^0$ alone (see the scenario's section)."),
     "sensor_graph": ("Fig. 8", "The communication graph $G_c$ of the sensor network."),
     "sensor_velocity_full": ("Fig. 9", "Velocity-actuated robots, full information: "
                              "disturbance-free gradient play (solid), disturbed gradient "
@@ -44,6 +55,18 @@ PAPER_FIGURES = {
                              "doubleIntDynDistPart (dashed) against gradient play with "
                              "(dotted) and without (solid) the disturbance."),
 }
+# Said of every sensor figure: what each row shows.
+SENSOR_ROWS = (
+    " The disturbance acts on the first coordinate only (top row); the second "
+    "coordinate (bottom row) is undisturbed and the same under every scheme, so it is "
+    "drawn once (each row's title gives the largest difference between the schemes). "
+    "The right-hand panels show where the schemes settle, on their own scale."
+)
+for _stem in PAPER_FIGURES:
+    if _stem.startswith("sensor_") and _stem != "sensor_graph":
+        PAPER_FIGURES[_stem] = (PAPER_FIGURES[_stem][0], PAPER_FIGURES[_stem][1] + SENSOR_ROWS)
+# Where the sensor figures split their time axis: after the transient.
+SPLIT_AT = {"sensor_velocity_full": 2.0}
 
 # What differs from the paper, and why.
 DEVIATIONS = (
@@ -64,12 +87,20 @@ DEVIATIONS = (
     "dotted lines 'the disturbance-free learning algorithm' for the force-actuated "
     "ones (Figs. 11-12).",
     "**OSNR drawing**: the pilot tones (10-100 kHz) oscillate far faster than a figure "
-    "can show, so each channel gets its own panel and each scheme is drawn as its "
-    "min-max band and mean over a 0.1 ms window (one period of the slowest tone); the "
-    "paper plots raw curves.",
+    "can show, so each channel gets its own panel and gradient play, which keeps "
+    "oscillating, is drawn as its min-max band and mean over a 0.1 ms window (one "
+    "period of the slowest tone); the internal-model agents, which settle, as raw "
+    "curves (the paper plots raw curves for both).",
+    "**Sensor drawing**: the disturbance-free run is a wide pale line under the "
+    "others, so that the dashed internal-model curves stay visible where they reach "
+    "it; the second coordinate, the same under every scheme, is drawn once; the time "
+    "axis is split after the transient, the later part on its own scale.",
     "**Units and initial conditions** (not given in the paper): time in s and "
     "positions in m for the robots, starting at $x_i(0) = r_i / 2$ at rest; OSNR time "
-    "in units of 100 µs (plotted in ms), powers in mW, $x_i(0) = 0.2$ mW; every "
+    "in units of 100 µs ($\\omega_i = 2\\pi i$ per unit is $f_i = 10 i$ kHz; every "
+    "figure of `nejax reproduce`, `nejax montecarlo` and `nejax tune` plots it in ms, "
+    "while `t1` and the times in `summary.json` stay in the simulation's unit), "
+    "powers in mW, $x_i(0) = 0.2$ mW; every "
     "observer starts with a zero disturbance estimate, $\\xi_i(0) = -K_i v_i^{r-1}(0)$.",
     "**Observer poles and horizons** (not given): $(-2, -2)$ for the robots, "
     "$(-30, -31, -32)$ for the OSNR channels; horizons long enough for the slowest "
@@ -144,6 +175,71 @@ def _checks(name: str, runs: dict[str, dict]) -> list[tuple[str, bool]]:
     return out
 
 
+def _osnr_offset(scenario, solutions) -> dict[str, Any]:
+    """Why gradient play's mean OSNR sits above the NE's, measured: gradient play run
+    again with the constant part of $d_i$ alone (the tones off; the same compiled
+    loop), where it rests at $\\bar x$; the OSNR shift that rest point makes, and what
+    the tones add on top over the last period of the slowest tone (the time average of
+    a nonlinear response is not the response at the average)."""
+    from ._scenarios import osnr_ratio
+
+    p = scenario.params
+    n0, Gamma = np.asarray(p["n0"]), np.asarray(p["Gamma"])
+
+    def decibel(x):
+        return 10 * np.log10(np.asarray(osnr_ratio(x, n0, Gamma)))
+
+    w_bias = np.array(scenario.w0)
+    w_bias[:, 1:] = 0.0  # w_i = (bias, tone, tone): the tones off
+    bias = scenario.simulate("gradient_play", w0=w_bias)
+    rest = np.asarray(bias.actions)[-1, :, 0]
+    sol = solutions["gradient_play"]
+    ts, x = np.asarray(sol.ts), np.asarray(sol.actions)[..., 0]
+    last = (ts >= ts[-1] - 1.0) & (ts < ts[-1])  # one period of the slowest tone
+    mean_db = decibel(x[last]).mean(axis=0)
+    ne_db, rest_db = decibel(np.asarray(scenario.x_star)[:, 0]), decibel(rest)
+    return {
+        "bias": float(w_bias[0, 0]),
+        "rest_point": rest.tolist(),
+        "rest_point_status": str(bias.status),
+        "rest_point_tail_fluctuation": float(
+            np.max(np.ptp(np.asarray(bias.actions)[-max(2, len(ts) // 10):], axis=0))
+        ),
+        "rest_point_ne_error": float(np.linalg.norm(rest - np.asarray(scenario.x_star)[:, 0])),
+        "ne_osnr_db": ne_db.tolist(),
+        "rest_osnr_db": rest_db.tolist(),
+        "mean_osnr_db": mean_db.tolist(),
+        "bias_shift_db": (rest_db - ne_db).tolist(),
+        "tone_shift_db": (mean_db - rest_db).tolist(),
+        "total_shift_db": (mean_db - ne_db).tolist(),
+    }
+
+
+def _offset_text(offset: dict) -> str:
+    """The paragraph of REPORT.md that says why gradient play's mean sits above the NE."""
+
+    def span(key):
+        v = np.asarray(offset[key])
+        return f"{v.min():+.3f} to {v.max():+.3f} dB"
+
+    return (
+        "**Why gradient play's mean sits above the NE.** The pilot-tone disturbance "
+        "$d_i = P^0[1 + m_i \\sin(\\omega_i t)]$ has a constant part "
+        f"$P^0$ = {offset['bias']:g} (mW per 100 µs), which gradient play does not "
+        "cancel. Run with that part alone (the tones off, the same loop), gradient play "
+        "rests at $\\bar x$ (with full information $F(\\bar x) = P^0 \\mathbf 1$ "
+        "there), "
+        f"$\\|\\bar x - x^*\\|$ = {offset['rest_point_ne_error']:.4f} mW (status "
+        f"{offset['rest_point_status']}, tail fluctuation "
+        f"{offset['rest_point_tail_fluctuation']:.1e} mW), where the OSNRs differ from "
+        f"the NE's by {span('bias_shift_db')}: the sensor network's offset, here from "
+        "the tones' bias. The tones act on top through the nonlinear cost (the time "
+        "average of a nonlinear response is not the response at the average): over "
+        "the last 0.1 ms the mean OSNR differs from that at $\\bar x$ by "
+        f"{span('tone_shift_db')}, and from the NE's by {span('total_shift_db')} in all."
+    )
+
+
 def _figure_stems(name: str, has_graph: bool) -> list[str]:
     """The file stems of a scenario's figures: its own, then its graph's."""
     if not has_graph:
@@ -151,7 +247,7 @@ def _figure_stems(name: str, has_graph: bool) -> list[str]:
     return [name, "osnr_graph" if name.startswith("osnr") else "sensor_graph"]
 
 
-def _figure_job(name, scenario, solutions, out: pathlib.Path) -> tuple:
+def _figure_job(name, scenario, solutions, out: pathlib.Path, rest_point=None) -> tuple:
     """The arguments of `_figures` as numpy data, which pickles cheaply (the scenario
     itself holds the user's cost closures, which do not pickle)."""
     import jax
@@ -161,13 +257,14 @@ def _figure_job(name, scenario, solutions, out: pathlib.Path) -> tuple:
 
     osnr = None
     if name.startswith("osnr"):
-        osnr = (np.asarray(scenario.params["n0"]), np.asarray(scenario.params["Gamma"]))
+        osnr = (np.asarray(scenario.params["n0"]), np.asarray(scenario.params["Gamma"]),
+                rest_point)
     return name, host(solutions), osnr, scenario.graph, out
 
 
 def _figures(name, solutions, osnr, graph, out: pathlib.Path) -> list[str]:
     """Write the scenario's figure (and its graph's) as PNG and PDF; returns the file
-    stems. `osnr` is `(n0, Gamma)` for the OSNR scenarios, else None."""
+    stems. `osnr` is `(n0, Gamma, rest_point)` for the OSNR scenarios, else None."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -175,15 +272,52 @@ def _figures(name, solutions, osnr, graph, out: pathlib.Path) -> list[str]:
 
     title = FIGURE_TITLES.get(name, name)
     if osnr is not None:
-        fig = plot_osnr(solutions, *osnr, title=title)
+        n0, Gamma, rest = osnr
+        fig = plot_osnr(
+            solutions, n0, Gamma, title=title, rest_point=rest,
+            rest_label="OSNR where gradient play rests\nunder the bias $P^0$ of $d_i$ "
+            "alone\n(tones off)",
+        )
     else:
-        fig = plot_sensor(solutions, title=title)
+        unit = "m/s" if "velocity" in name else "m/s$^2$"
+        fig = plot_sensor(
+            solutions, title=title, split_at=SPLIT_AT.get(name), disturbance_unit=unit
+        )
     stems = _figure_stems(name, graph is not None)
     save_figure(fig, out, name)
     if graph is not None:
         label = "Random communication graph $G_c$" if osnr is not None else "Sensor graph $G_c$"
         save_figure(plot_graph(graph, title=label), out, stems[1])
     return stems
+
+
+def _error_panel(name, solutions):
+    """The NE-error panel of scenario `name`: only the times and errors travel."""
+    import types
+
+    from ._plot import ErrorPanel, time_axis
+
+    unit, scale = time_axis(name)
+    runs = {
+        s: types.SimpleNamespace(ts=np.asarray(sol.ts), ne_error=np.asarray(sol.ne_error))
+        for s, sol in solutions.items()
+    }
+    return ErrorPanel(name, runs, unit, scale, "mW" if name.startswith("osnr") else "m")
+
+
+def _error_figure(panels, out: pathlib.Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from ._plot import plot_ne_errors, save_figure
+
+    fig = plot_ne_errors(
+        panels, threshold=CONVERGED,
+        title=r"NE error $\|x(t) - x^*\|$: the internal model reaches $x^*$, "
+        "gradient play does not",
+    )
+    save_figure(fig, out, "ne_error")
+    return ["ne_error"]
 
 
 def _import_plotting() -> None:
@@ -213,12 +347,16 @@ class _FigureProcess:
         except RuntimeError:
             pass
 
-    def submit(self, job: tuple) -> None:
-        self._jobs[job[0]] = job
+    def submit(self, job: tuple, function=None, name: Optional[str] = None) -> None:
+        """Draw `function(*job)` (default `_figures`), reported under `name` (default
+        `job[0]`, the scenario)."""
+        function = _figures if function is None else function
+        name = job[0] if name is None else name
+        self._jobs[name] = (function, job)
         try:
-            self._futures[job[0]] = self._pool.submit(_figures, *job)
+            self._futures[name] = self._pool.submit(function, *job)
         except RuntimeError:  # the pool broke or cannot start a process
-            self._futures[job[0]] = None
+            self._futures[name] = None
 
     def wait(self) -> dict[str, Optional[BaseException]]:
         """Every submitted scenario's error while drawing, or None."""
@@ -233,7 +371,8 @@ class _FigureProcess:
                 errors[name] = None
             except concurrent.futures.process.BrokenProcessPool:
                 try:
-                    _figures(*self._jobs[name])
+                    function, job = self._jobs[name]
+                    function(*job)
                     errors[name] = None
                 except Exception as error:  # noqa: BLE001 - reported by the caller
                     errors[name] = error
@@ -269,6 +408,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
     report: dict[str, dict] = {}
     failures: list[str] = []
     drawing = _FigureProcess()
+    panels = []  # of the NE-error figure, one per scenario that ran
     for k, name in enumerate(names, 1):
         print(f"[{k}/{len(names)}] {name}", flush=True)
         t_start = time.perf_counter()
@@ -291,6 +431,16 @@ def run_reproduce(args: argparse.Namespace) -> int:
                     )
                     if r["status"] != "successful":
                         failures.append(f"{name}/{scheme}: solver status {r['status']}")
+                offset = None
+                if name.startswith("osnr"):
+                    t = time.perf_counter()
+                    offset = _osnr_offset(scenario, solutions)
+                    print(
+                        f"    gradient play with the bias P0 alone rests "
+                        f"{offset['rest_point_ne_error']:.4f} mW from the NE "
+                        f"({time.perf_counter() - t:.1f} s)",
+                        flush=True,
+                    )
             graph = None
             if scenario.graph is not None:
                 graph = {
@@ -303,9 +453,13 @@ def run_reproduce(args: argparse.Namespace) -> int:
                 "graph": graph,
                 "runs": runs,
             }
+            if offset is not None:
+                summary["scenarios"][name]["gradient_play_offset"] = offset
             checks = _checks(name, runs)
             failures += [f"{name}: check failed: {text}" for text, ok in checks if not ok]
-            drawing.submit(_figure_job(name, scenario, solutions, out))
+            rest = None if offset is None else np.asarray(offset["rest_point"])
+            drawing.submit(_figure_job(name, scenario, solutions, out, rest))
+            panels.append(_error_panel(name, solutions))
             files = _figure_stems(name, scenario.graph is not None)
             extra = {}
             if name.startswith("osnr"):
@@ -332,6 +486,10 @@ def run_reproduce(args: argparse.Namespace) -> int:
         except Exception as error:  # noqa: BLE001 - reported, then the exit code says so
             failures.append(f"{name}: {type(error).__name__}: {error}")
             print(f"    FAILED: {type(error).__name__}: {error}", file=sys.stderr, flush=True)
+    overview = []
+    if panels:
+        drawing.submit((panels, out), _error_figure, name="ne_error")
+        overview.append("ne_error")
     t_wait = time.perf_counter()
     for name, error in drawing.wait().items():
         if error is not None:
@@ -340,7 +498,9 @@ def run_reproduce(args: argparse.Namespace) -> int:
     print(f"figures done {time.perf_counter() - t_wait:.1f} s after the last scenario", flush=True)
     total = time.perf_counter() - start
     (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
-    (out / "REPORT.md").write_text(_report_markdown(summary, report, failures, total))
+    (out / "REPORT.md").write_text(
+        _report_markdown(summary, report, failures, total, overview)
+    )
     print(f"wrote {out / 'summary.json'} and {out / 'REPORT.md'} in {total:.1f} s")
     if failures:
         print("nejax reproduce: FAILED:\n  " + "\n  ".join(failures), file=sys.stderr)
@@ -349,8 +509,14 @@ def run_reproduce(args: argparse.Namespace) -> int:
 
 
 def _report_markdown(
-    summary: dict, report: dict, failures: list[str], total: Optional[float]
+    summary: dict,
+    report: dict,
+    failures: list[str],
+    total: Optional[float],
+    overview: Sequence[str] = (),
 ) -> str:
+    """REPORT.md: the figures (the `overview` ones, drawn from every scenario, first),
+    the deviations from the paper, and per scenario its figures, numbers and checks."""
     lines = [
         "# nejax reproduce: Romano & Pavel, Section VI",
         "",
@@ -365,16 +531,28 @@ def _report_markdown(
         "|---|---|---|",
     ]
     shown = set()
-    for name in summary["scenarios"]:
-        for stem in report.get(name, {}).get("files", []):
-            if stem in shown:
-                continue
-            shown.add(stem)
-            figure, caption = PAPER_FIGURES.get(stem, ("", ""))
-            lines.append(f"| [{stem}.png]({stem}.png), [pdf]({stem}.pdf) | {figure} | {caption} |")
+    stems = list(overview) + [
+        stem for name in summary["scenarios"] for stem in report.get(name, {}).get("files", [])
+    ]
+    for stem in stems:
+        if stem in shown:
+            continue
+        shown.add(stem)
+        figure, caption = PAPER_FIGURES.get(stem, ("", ""))
+        lines.append(f"| [{stem}.png]({stem}.png), [pdf]({stem}.pdf) | {figure} | {caption} |")
     lines += ["", "## Deviations from the paper", ""]
     lines += [f"- {text}" for text in DEVIATIONS]
     lines.append("")
+    for stem in overview:
+        figure, caption = PAPER_FIGURES.get(stem, ("", ""))
+        lines += [
+            "## The NE error of every scheme",
+            "",
+            f"![{caption}]({stem}.png)",
+            "",
+            f"*{stem}.png ({figure}): {caption}*",
+            "",
+        ]
     placed = set()
     for name, entry in summary["scenarios"].items():
         rep = report.get(name, {})
@@ -423,6 +601,9 @@ def _report_markdown(
                     "evaluate their costs at their estimates only, which "
                     + ("stay inside the domain." if inside else "do NOT all stay inside it.")
                 )
+            lines.append("")
+        if "gradient_play_offset" in entry:
+            lines.append(_offset_text(entry["gradient_play_offset"]))
             lines.append("")
         for text, ok in rep.get("checks", []):
             lines.append(f"- {'PASS' if ok else 'FAIL'}: {text}")

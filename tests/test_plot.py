@@ -1,11 +1,29 @@
 """Figures: what a reader must be able to see in them."""
 
+import equinox as eqx
 import jax.numpy as jnp
+from matplotlib.collections import PolyCollection
+from matplotlib.colors import to_rgba
+from matplotlib.patches import Patch
 import numpy as np
 import pytest
 
 import nejax as nx
 from nejax import _plot
+
+
+def legends(fig):
+    """Every legend of `fig` and of its subfigures."""
+    found = list(fig.legends)
+    for sub in getattr(fig, "subfigs", []):
+        found += legends(sub)
+    return found
+
+
+def row_titles(fig):
+    """The titles of the sensor figure's rows (subfigures), top first."""
+    plots = fig.subfigs[0]
+    return [row._suptitle.get_text() for row in plots.subfigs]
 
 
 def test_rolling_envelope_matches_a_direct_computation():
@@ -37,8 +55,43 @@ def test_sensor_figure_shows_every_robot_and_splits_a_long_run(sensor_runs):
     assert len(markers) == 5
     offsets = {line.get_markevery()[0] for line in lines}
     assert len(offsets) == 5
-    assert len(fig.legends) == 2  # one for the schemes, one for the robots
+    assert len(legends(fig)) == 2  # one for the schemes, one for the robots
     assert "$" in axes[0].get_ylabel()
+    # The right panel has its own scale, on where the schemes settle: the transient's
+    # range (x(0) reaches -2) would squeeze gradient play's 0.25 m offset.
+    assert axes[1].get_ylim()[0] > -1.0 > axes[0].get_ylim()[0]
+
+
+def test_sensor_figure_says_which_coordinate_is_disturbed(sensor_runs):
+    fig = nx.plot_sensor(sensor_runs, disturbance_unit="m/s")
+    first, second = row_titles(fig)
+    assert "disturbed, $d_{i,1} = 0.5$ m/s" in first and "coincide" not in first
+    assert "undisturbed, $d_{i,2} = 0$" in second
+    # The second coordinate is the same under every scheme (to the solver's
+    # tolerance): drawn once, and said so with the difference measured.
+    x = {s: np.asarray(sol.actions)[..., 1] for s, sol in sensor_runs.items()}
+    gap = max(np.max(np.abs(v - x["disturbance_free"])) for v in x.values())
+    assert 0 < gap < 1e-6 and f"largest difference {gap:.1e} m" in second
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    assert len(axes[0].get_lines()) == 15 and len(axes[2].get_lines()) == 5
+    labels = [t.get_text() for leg in legends(fig) for t in leg.get_texts()]
+    assert "every scheme, where they coincide" in labels
+    # The dashed internal-model curves lie on top of the wide pale disturbance-free
+    # ones, so that both stay visible where they meet.
+    wide = [l for l in axes[0].get_lines() if l.get_linewidth() > 3]
+    dashed = [l for l in axes[0].get_lines() if l.get_linestyle() == "--"]
+    assert len(wide) == len(dashed) == 5
+    assert min(l.get_zorder() for l in dashed) > max(l.get_zorder() for l in wide)
+    assert all(l.get_alpha() < 1 for l in wide)
+
+    # Schemes that differ in the second coordinate are all drawn.
+    moved = dict(sensor_runs)
+    moved["gradient_play"] = eqx.tree_at(
+        lambda s: s.actions, moved["gradient_play"], moved["gradient_play"].actions + 0.1
+    )
+    fig = nx.plot_sensor(moved)
+    assert "coincide" not in row_titles(fig)[1]
+    assert len([ax for ax in fig.axes if ax.get_visible()][2].get_lines()) == 15
 
 
 def test_short_runs_keep_one_time_axis(sensor_runs):
@@ -47,19 +100,93 @@ def test_short_runs_keep_one_time_axis(sensor_runs):
     assert len(fig.axes) == 2
 
 
-def test_osnr_figure_keeps_the_ne_lines_visible():
+@pytest.fixture(scope="module")
+def osnr_runs():
     sc = nx.scenarios.get("osnr_full")
-    runs = {s: sc.simulate(s, t1=2.0, num_saves=401) for s in sc.schemes}
+    return sc, {s: sc.simulate(s, t1=2.0, num_saves=401) for s in sc.schemes}
+
+
+def test_osnr_figure_keeps_the_ne_lines_visible(osnr_runs):
+    sc, runs = osnr_runs
     p = sc.params
-    fig = nx.plot_osnr(runs, np.asarray(p["n0"]), np.asarray(p["Gamma"]))
+    rest = np.asarray(sc.x_star) * 1.05
+    fig = nx.plot_osnr(runs, np.asarray(p["n0"]), np.asarray(p["Gamma"]), rest_point=rest)
     panels = [ax for ax in fig.axes if ax.get_visible()]
     assert len(panels) == 10  # one per channel
     ne = 10 * np.log10(np.asarray(nx.scenarios.osnr_ratio(sc.x_star[:, 0], p["n0"], p["Gamma"])))
+    at_rest = 10 * np.log10(np.asarray(nx.scenarios.osnr_ratio(rest[:, 0], p["n0"], p["Gamma"])))
     for i, ax in enumerate(panels):
         black = [line for line in ax.get_lines() if line.get_color() == "k"]
         assert len(black) == 1 and np.isclose(black[0].get_ydata()[0], ne[i])
+        grey = [line for line in ax.get_lines() if line.get_linestyle() == "-."]
+        assert len(grey) == 1 and np.isclose(grey[0].get_ydata()[0], at_rest[i])
         low, high = ax.get_ylim()
         assert low < ne[i] < high
+        assert ax.get_xlabel() in ("", "time $t$ (ms)")
+    assert panels[-1].get_xlim()[1] == pytest.approx(0.2 * 1.05)  # 2 units of 100 µs
+
+
+def test_osnr_legend_lists_exactly_what_is_drawn(osnr_runs):
+    # Gradient play keeps oscillating: a band and its mean. The internal model
+    # settles: its raw curve, and no band (before, a band that collapsed onto the
+    # line was still in the legend, and two overlapping bands made a third colour).
+    sc, runs = osnr_runs
+    p = sc.params
+    fig = nx.plot_osnr(runs, np.asarray(p["n0"]), np.asarray(p["Gamma"]))
+    (legend,) = fig.legends
+    patches = [h for h in legend.legend_handles if isinstance(h, Patch)]
+    labels = [t.get_text() for t in legend.get_texts()]
+    assert len(patches) == 1 and "gradient play" in labels[1] and "min-max" in labels[1]
+    assert not any("internal model" in t and "min-max" in t for t in labels)
+    band = to_rgba(_plot.SCHEME_COLORS["gradient_play"])[:3]
+    for ax in (ax for ax in fig.axes if ax.get_visible()):
+        fills = [c for c in ax.collections if isinstance(c, PolyCollection)]
+        assert [tuple(np.round(f.get_facecolor()[0][:3], 6)) for f in fills] == [
+            tuple(np.round(band, 6))
+        ]
+        im = [l for l in ax.get_lines() if l.get_linestyle() == "--"]
+        assert len(im) == 1 and len(im[0].get_xdata()) == 401  # raw, every save
+
+
+def test_log_limits_come_from_the_data():
+    err = np.concatenate([[0.0, 1e-300], np.logspace(-1, -12, 998)])
+    low, high = _plot.log_limits(err)
+    assert 1e-13 < low < 1e-12 and high == pytest.approx(0.2)
+    # Values below the round-off floor (eps times the largest) do not count, however
+    # many: the 1e-300 that stands for an error of exactly 0, say.
+    low, _ = _plot.log_limits(np.concatenate([np.full(10, 1e-300), np.ones(10)]))
+    assert low == 0.5
+    assert _plot.log_limits(np.zeros(3), [np.nan]) is None
+
+
+def test_ne_error_figure_is_on_a_log_axis_from_the_data(sensor_runs):
+    panel = _plot.ErrorPanel("sensor", sensor_runs, "s", 1.0, "m")
+    osnr = {s: eqx.tree_at(lambda r: r.ne_error, sol, sol.ne_error.at[0].set(0.0))
+            for s, sol in sensor_runs.items()}
+    fig = _plot.plot_ne_errors(
+        [panel, _plot.ErrorPanel("osnr", osnr, "ms", 0.1, "mW")], threshold=1e-3
+    )
+    first, second = [ax for ax in fig.axes if ax.get_visible()]
+    assert first.get_yscale() == "log" and first.get_xlabel() == "time $t$ (s)"
+    assert second.get_xlabel() == "time $t$ (ms)" and second.get_xlim()[1] == pytest.approx(6.0)
+    assert "(mW)" in second.get_ylabel()
+    # The errors exactly 0 at t = 0 do not stretch the axis: it starts just below the
+    # smallest positive error.
+    errors = np.concatenate([np.asarray(s.ne_error) for s in osnr.values()])
+    smallest = errors[errors > 0].min()
+    low, high = second.get_ylim()
+    assert smallest / 10 < low < smallest and high > errors.max()
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels == [_plot.SCHEME_LABELS[s] for s in sensor_runs] + ["check threshold 0.001"]
+
+
+def test_osnr_figures_plot_the_simulation_unit_in_ms():
+    # omega_i = 2 pi i per time unit is f_i = 10 i kHz: the unit is 100 µs = 0.1 ms.
+    sc = nx.scenarios.get("osnr_full")
+    assert sc.params["time_unit"] == "100 us"
+    assert np.allclose(np.asarray(sc.params["omegas"]) / (2 * np.pi), np.arange(1, 11))
+    assert _plot.time_axis("osnr_partial") == ("ms", 0.1)
+    assert _plot.time_axis("sensor_force_full") == ("s", 1.0)
 
 
 def test_save_figure_writes_png_and_pdf(tmp_path):
@@ -91,3 +218,4 @@ def test_montecarlo_says_when_an_output_does_not_vary(tmp_path):
                            **options)
     assert np.ptp(varied.settling_time) > 0
     assert "does not change the settling time" not in " ".join(varied.summary().remarks)
+

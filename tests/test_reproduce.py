@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from nejax import _cli
+import nejax
 import nejax._scenarios
 
 
@@ -25,7 +26,7 @@ def test_files_and_json_shape(reproduced, capsys):
     code, out = reproduced
     assert code == 0
     for name in ("sensor_velocity_full.png", "osnr_full.png", "sensor_velocity_full.pdf",
-                 "osnr_full.pdf", "summary.json", "REPORT.md"):
+                 "osnr_full.pdf", "ne_error.png", "ne_error.pdf", "summary.json", "REPORT.md"):
         assert (out / name).stat().st_size > 1000, name
     assert (out / "sensor_velocity_full.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "osnr_full.pdf").read_bytes()[:5] == b"%PDF-"
@@ -38,7 +39,8 @@ def test_files_and_json_shape(reproduced, capsys):
     assert isinstance(summary["nejax_version"], str)
     assert set(summary["scenarios"]) == {"sensor_velocity_full", "osnr_full"}
     for name, entry in summary["scenarios"].items():
-        assert set(entry) == {"params", "ne", "graph", "runs"}
+        extra = {"gradient_play_offset"} if name.startswith("osnr") else set()
+        assert set(entry) == {"params", "ne", "graph", "runs"} | extra
         assert entry["graph"] is None  # full information
         assert isinstance(entry["params"], dict) and "K" in entry["params"]
         ne = np.asarray(entry["ne"])
@@ -60,7 +62,10 @@ def test_files_and_json_shape(reproduced, capsys):
     # Each file mapped to its figure of the paper, each image shown once, deviations
     # listed, times labelled.
     assert "| Fig. 9 |" in report and "| Figs. 3 and 4 |" in report
-    assert report.count("![") == 2
+    # The NE error of every scheme on a log axis, listed first.
+    assert report.index("[ne_error.png]") < report.index("[sensor_velocity_full.png]")
+    assert "## The NE error of every scheme" in report and "(ne_error.png)" in report
+    assert report.count("![") == 3
     assert "## Deviations from the paper" in report and "2.6158" in report
     assert "- Time: " in report and "compiling" in report
 
@@ -82,6 +87,30 @@ def test_qualitative_results(reproduced):
     assert osnr["gradient_play"]["final_ne_error"] > 1e-3
     assert osnr["internal_model"]["tail_fluctuation"] < 1e-6
     assert osnr["internal_model"]["final_ne_error"] < 1e-6
+
+
+def test_report_says_why_gradient_play_sits_above_the_ne(reproduced):
+    _, out = reproduced
+    entry = json.loads((out / "summary.json").read_text())["scenarios"]["osnr_full"]
+    offset = entry["gradient_play_offset"]
+    # The claim: over the last period, gradient play's mean OSNR is above the NE's in
+    # every channel, and mostly for the bias P0 of d_i: with the bias alone it rests
+    # at x_bar, where F(x_bar) = P0 1 (full information).
+    total, bias = np.asarray(offset["total_shift_db"]), np.asarray(offset["bias_shift_db"])
+    assert np.all(total > 0) and np.all(bias > 0)
+    np.testing.assert_allclose(total, bias + np.asarray(offset["tone_shift_db"]), atol=1e-12)
+    assert np.all(np.abs(offset["tone_shift_db"]) < bias)
+    assert offset["bias"] == entry["params"]["P0"] and offset["rest_point_status"] == "successful"
+    sc = nejax._scenarios.get("osnr_full")
+    rest = np.asarray(offset["rest_point"]).reshape(10, 1)
+    F = np.asarray(nejax.pseudo_gradient(sc.game, rest))
+    # (to 1e-3: at t1 the run still moves by its tail fluctuation, ~1e-5 mW)
+    np.testing.assert_allclose(F, entry["params"]["P0"], atol=1e-3)
+    report = (out / "REPORT.md").read_text()
+    text = report[report.index("**Why gradient play's mean sits above the NE.**"):]
+    lo, hi = min(offset["total_shift_db"]), max(offset["total_shift_db"])
+    assert f"from the NE's by {lo:+.3f} to {hi:+.3f} dB in all" in text
+    assert f"{offset['rest_point_ne_error']:.4f} mW" in text
 
 
 def test_failing_scenario_exits_nonzero(tmp_path, capsys, monkeypatch):
