@@ -10,7 +10,24 @@ import jax.numpy as jnp
 import numpy as np
 
 
+# The simulation's time unit of each scenario family (what `t1`, `summary.json` and
+# `results.npz` hold); the plots relabel it as `nejax._plot.time_axis` says (OSNR in
+# ms, like every figure of `nejax reproduce`).
 TIME_UNITS = {"sensor": "s", "osnr": "100 µs"}
+
+
+def plotted(result, scenario: str):
+    """`result` with its times (`ts`, `settling_time`) in the figures' unit of
+    `scenario` (`nejax._plot.time_axis`), and that unit."""
+    import equinox as eqx
+
+    from ._plot import time_axis
+
+    unit, scale = time_axis(scenario)
+    if scale == 1.0:
+        return result, unit
+    times = (np.asarray(result.ts) * scale, np.asarray(result.settling_time) * scale)
+    return eqx.tree_at(lambda r: (r.ts, r.settling_time), result, times), unit
 
 
 def disturbance_box(w0, spread: float):
@@ -78,7 +95,9 @@ def run_montecarlo(args: argparse.Namespace) -> int:
     )
     out = Path(args.out)
     summary = result.save(out)
-    result.save_plots(out, time_unit=TIME_UNITS["osnr" if args.scenario.startswith("osnr") else "sensor"])
+    time_unit = TIME_UNITS["osnr" if args.scenario.startswith("osnr") else "sensor"]
+    shown, plot_unit = plotted(result, args.scenario)
+    shown.save_plots(out, time_unit=plot_unit)
     meta = {
         "scenario": args.scenario,
         "n": args.n,
@@ -86,6 +105,8 @@ def run_montecarlo(args: argparse.Namespace) -> int:
         "spread": args.spread,
         "start": args.start,
         "t1": float(t1),
+        "time_unit": time_unit,
+        "plot_time_unit": plot_unit,
         "W": {"low": np.asarray(W.low).tolist(), "high": np.asarray(W.high).tolist()},
     }
     (out / "run.json").write_text(json.dumps(meta, indent=2))
@@ -97,4 +118,9 @@ def run_montecarlo(args: argparse.Namespace) -> int:
     )
     for remark in summary["remarks"]:
         print(f"note: {remark}")
+    if plot_unit != time_unit:
+        print(
+            f"note: times (t1, settling times, the notes above) are in units of "
+            f"{time_unit}; the plots show them in {plot_unit}."
+        )
     return 0 if summary["fraction_converged"] == 1.0 else 1

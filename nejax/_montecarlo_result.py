@@ -185,10 +185,30 @@ class MonteCarloResult(eqx.Module):
             method=self.method,
         )
 
+    def resolution(self) -> tuple[float, str]:
+        """The smallest difference in the NE error this run resolves, and where it
+        comes from: the solver's tolerance, `atol + rtol * max|x(t1)|`, for an adaptive
+        ODE run; round-off otherwise (the exact linear path, fixed steps, SDEs)."""
+        finite = self.final_actions[np.isfinite(self.final_actions)]
+        scale = float(np.max(np.abs(finite))) if finite.size else 1.0
+        step = self.step or {}
+        if "rtol" in step and "atol" in step:
+            rtol, atol = float(step["rtol"]), float(step["atol"])
+            value = atol + rtol * scale
+            return value, (
+                f"the solver tolerance (atol + rtol max|x(t1)| = {atol:g} + {rtol:g} x "
+                f"{scale:.3g} = {value:.2g})"
+            )
+        value = 1e3 * np.finfo(float).eps * max(1.0, scale)
+        return value, f"round-off (1000 eps max(1, max|x(t1)|) = {value:.2g})"
+
     def remarks(self) -> list[str]:
-        """Notes on what does and does not vary across the trajectories."""
+        """Notes on what does and does not vary across the trajectories. A spread
+        below what the run resolves (`resolution`: the solver tolerance, or the save
+        interval for settling times) is said to be so, not reported as a finding."""
         notes = []
         dt = float(self.ts[1] - self.ts[0]) if self.ts.shape[0] > 1 else 0.0
+        resolution, source = self.resolution()
         settled = self.settling_time[np.isfinite(self.settling_time)]
         if settled.size > 1 and np.ptp(settled) <= dt:
             notes.append(
@@ -203,10 +223,17 @@ class MonteCarloResult(eqx.Module):
         for name in ("final_ne_error", "peak_ne_error", "settling_time"):
             v = getattr(self, name)
             v = v[np.isfinite(v)]
-            if v.size > 1 and np.max(np.abs(v)) > 0:
+            floor = dt if name == "settling_time" else resolution
+            if v.size > 1 and np.max(np.abs(v)) > 0 and np.ptp(v) > floor:
                 spreads[name] = float(np.ptp(v) / np.max(np.abs(v)))
         final = self.final_ne_error[np.isfinite(self.final_ne_error)]
-        if final.size > 1 and np.ptp(final) <= self.tol:
+        if final.size > 1 and np.ptp(final) <= resolution:
+            notes.append(
+                f"The final NE error varies by {np.ptp(final):.3g} across the "
+                f"trajectories, below {source}: not resolved by this run, so not an "
+                "effect of w(0)."
+            )
+        elif final.size > 1 and np.ptp(final) <= self.tol:
             notes.append(
                 f"The final NE error varies by {np.ptp(final):.3g} < tol = {self.tol:g} "
                 "across the trajectories."
@@ -216,6 +243,11 @@ class MonteCarloResult(eqx.Module):
             notes.append(
                 f"The output that varies most with w(0) is {name}, by "
                 f"{100 * spreads[name]:.3g} % of its largest value."
+            )
+        elif notes:
+            notes.append(
+                "No output varies with w(0) beyond what the run resolves (the save "
+                f"interval {dt:g} for settling times; for the NE errors {source})."
             )
         return notes
 
@@ -323,7 +355,8 @@ class MonteCarloResult(eqx.Module):
 
     def plot_envelope(self, ax=None, *, time_unit: str = ""):
         """Minimum, geometric mean and maximum NE error over the batch, against time,
-        with the worst trajectory."""
+        with the worst trajectory; the log axis spans the data (`nejax._plot.log_limits`:
+        an error of exactly 0, as at the start from the NE, does not stretch it)."""
         ax = _axes(ax)
         unit = f" ({time_unit})" if time_unit else ""
         lo, mid, hi = self.envelope
@@ -335,6 +368,13 @@ class MonteCarloResult(eqx.Module):
                 label="worst trajectory")
         ax.axhline(self.tol, color="k", lw=0.8, ls=":", label="tol")
         ax.set_yscale("log")
+        from ._plot import log_limits
+
+        # From the data, not from the clipping floor: a batch that starts at the NE
+        # has an error of exactly 0 at t = 0.
+        limits = log_limits(lo, mid, hi, self.worst_ne_error, self.tol)
+        if limits is not None:
+            ax.set_ylim(*limits)
         ax.set_xlabel(f"time $t${unit}")
         ax.set_ylabel(r"NE error $\|x(t) - x^*\|$")
         ax.set_title(f"NE error over {self.num_trajectories} trajectories", fontsize=10)

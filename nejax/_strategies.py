@@ -438,7 +438,8 @@ def compute_chunk(problem: Problem, idx, w, valid, maps):
     )
     per["ne_error"] = ne
     v = valid[:, None]
-    safe = jnp.where(jnp.isfinite(ne) & (ne > 0), ne, 1.0)
+    # An error of exactly 0 (a start at the NE) enters the geometric mean as 1e-300.
+    safe = jnp.where(jnp.isfinite(ne), ne, 1.0)
     use_log = v & jnp.isfinite(ne)
     final_key = jnp.where(valid, jnp.where(jnp.isnan(final), jnp.inf, final), -jnp.inf)
     worst = jnp.argmax(final_key)

@@ -63,6 +63,7 @@ def run_tune(args: argparse.Namespace) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
     import optax
 
     import nejax as nx
@@ -118,21 +119,34 @@ def run_tune(args: argparse.Namespace) -> int:
 
     ts, before = trajectories(result.initial_agents)
     _, after = trajectories(result.agents)
+    from ._plot import time_axis
+
+    # Times in the figures' unit (OSNR: ms, from the simulation's 100 µs), as in
+    # `nejax reproduce` and `nejax montecarlo`.
+    unit, scale = time_axis(args.scenario)
+    osnr = args.scenario.startswith("osnr")
+    error_unit = "mW" if osnr else "m"
+    ise_unit = r"mW$^2$ $\times$ 100 µs" if osnr else r"m$^2$ s"
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4))
     ax0.plot(np.asarray(result.loss_history))
     ax0.set(
-        xlabel="step",
-        ylabel=f"training loss (ISE, {result.loss_kind})",
+        xlabel="optimiser step",
+        ylabel=f"training loss (ISE, {result.loss_kind}; {ise_unit})",
         title=f"{args.scenario}: loss",
     )
+    ax0.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     for k in range(before.shape[0]):
         ax1.semilogy(
-            ts[k], before[k], "C0", alpha=0.7, label="hand-picked" if k == 0 else None
+            ts[k] * scale, before[k], "C0", alpha=0.7, label="hand-picked" if k == 0 else None
         )
         ax1.semilogy(
-            ts[k], after[k], "C1", alpha=0.7, label="tuned" if k == 0 else None
+            ts[k] * scale, after[k], "C1", alpha=0.7, label="tuned" if k == 0 else None
         )
-    ax1.set(xlabel="t", ylabel="||x(t) - x*||", title="held-out disturbances")
+    ax1.set(
+        xlabel=f"time $t$ ({unit})",
+        ylabel=rf"NE error $\|x(t) - x^*\|$ ({error_unit})",
+        title=f"{before.shape[0]} held-out disturbances",
+    )
     ax1.legend()
     fig.tight_layout()
     fig.savefig(out / "tune.png", dpi=120)

@@ -219,3 +219,60 @@ def test_montecarlo_says_when_an_output_does_not_vary(tmp_path):
     assert np.ptp(varied.settling_time) > 0
     assert "does not change the settling time" not in " ".join(varied.summary().remarks)
 
+
+def synthetic_batch(final, *, step, start_at_zero=True, n=4, T=41):
+    """A `MonteCarloResult` by hand: `n` trajectories whose NE error decays from 0.1
+    (the same peak for all) to `final` (one value per trajectory), exactly 0 at t = 0
+    when `start_at_zero`."""
+    import diffrax
+
+    ts = np.linspace(0.0, 10.0, T)
+    final = np.asarray(final, float)
+    err = 0.1 * (final[:, None] / 0.1) ** (ts[None, :] / ts[-1])
+    if start_at_zero:
+        err[:, 0] = 0.0
+    settle = np.full(n, ts[1 + np.argmax(err[0, 1:] < 1e-3)])
+    return nx.MonteCarloResult(
+        w0=np.zeros((n, 2, 1)), final_ne_error=final, settling_time=settle,
+        peak_ne_error=np.full(n, 0.1), final_consensus_error=np.zeros(n),
+        final_actions=np.full((n, 2, 1), 0.25), lambda2=np.full(n, np.nan),
+        result=np.full(n, int(diffrax.RESULTS.successful._value)), outcome=np.zeros(n, int),
+        ts=ts, envelope=np.stack([err.min(0), np.exp(np.log(np.maximum(err, 1e-300)).mean(0)),
+                                  err.max(0)]),
+        worst_ne_error=err[np.argmax(final)], ne_error=None, tol=1e-3, method="batched",
+        graphs=None, graph_key=None, wall_time=0.0, step=step,
+    )
+
+
+def test_montecarlo_notes_do_not_report_round_off_as_a_finding():
+    # Final errors of 1e-16 to 7e-16 (an OSNR batch from the NE): an 81 % spread of
+    # round-off, far below the solver tolerance.
+    tiny = synthetic_batch([1.4e-16, 3e-16, 5e-16, 7.3e-16], step=dict(rtol=1e-6, atol=1e-6))
+    notes = " ".join(tiny.remarks())
+    assert "below the solver tolerance (atol + rtol max|x(t1)| = 1e-06 + 1e-06 x 0.25" in notes
+    assert "final_ne_error" not in notes and "varies most" not in notes
+    assert "No output varies with w(0) beyond what the run resolves" in notes
+    assert tiny.resolution()[0] == pytest.approx(1e-6 + 1e-6 * 0.25)
+    # The exact linear path resolves down to round-off: a spread of 1e-9 is one.
+    real = synthetic_batch([2.0e-8, 2.2e-8, 2.4e-8, 2.6e-8], step=None)
+    notes = " ".join(real.remarks())
+    assert "varies by 6e-09 < tol = 0.001" in notes and "not resolved" not in notes
+    assert real.resolution()[1].startswith("round-off")
+    assert "The output that varies most with w(0) is final_ne_error" in notes
+
+
+def test_montecarlo_envelope_axis_ignores_the_exact_zero_at_the_start(tmp_path):
+    from matplotlib.figure import Figure
+
+    from nejax._montecarlo_cli import plotted
+
+    batch = synthetic_batch([1e-12, 2e-12, 3e-12, 4e-12], step=None)
+    ax = Figure().subplots()
+    batch.plot_envelope(ax)
+    low, high = ax.get_ylim()  # the error is exactly 0 at t = 0, then 1e-12 to 0.1
+    assert 1e-13 < low < 1e-12 and 0.1 < high < 1.0
+    # `nejax montecarlo` plots OSNR times in ms (the simulation's unit is 100 µs).
+    shown, unit = plotted(batch, "osnr_full")
+    assert unit == "ms" and shown.ts[-1] == pytest.approx(1.0)
+    assert shown.settling_time[0] == pytest.approx(0.1 * batch.settling_time[0])
+    assert plotted(batch, "sensor_velocity_full") == (batch, "s")
