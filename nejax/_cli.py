@@ -31,7 +31,7 @@ EXAMPLES = {
   nejax tune sensor_force_partial --steps 50
   nejax tune osnr_full --steps 20 --lr 0.05 --batch-size 16""",
     "quickstart": """example:
-  nejax quickstart --t1 30""",
+  nejax quickstart --t1 60""",
     "info": """example:
   nejax info""",
 }
@@ -241,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = command("quickstart", "run README's quickstart and print the final NE error")
-    p.add_argument("--t1", type=positive_float, default=60.0, help="horizon")
+    p.add_argument("--t1", type=positive_float, default=150.0, help="horizon")
 
     command("info", "print versions, devices and the compilation cache")
     return parser
@@ -300,25 +300,40 @@ def _quickstart(args: argparse.Namespace) -> int:
 
     import nejax as nx
 
+    from ._progress import Stopwatch
+
     r = jnp.array([[2.0, -2.0], [-2.0, -2.0], [-4.0, 2.0], [2.0, -4.0], [3.0, 3.0]])
 
     def cost(i, x):
         return x[i] @ x[i] + x[i] @ r[i] + jnp.sum((x[i] - x) ** 2)
 
-    game = nx.Game(cost, num_agents=5, dim=2)
-    agents = nx.Agents(
-        order=2, b=1.0, disturbance=nx.disturbance.constant(2), observer_poles=[-2.0, -2.0]
+    print(
+        f"quickstart: README's example, five force-actuated robots on a ring, "
+        f"disturbed by d_i = (0.5, 0), simulated to t1 = {args.t1:g}",
+        flush=True,
     )
-    sol = nx.simulate(
-        game,
-        agents,
-        t1=args.t1,
-        graph=nx.Graph.ring(5),
-        w0=jnp.tile(jnp.array([0.5, 0.0]), (5, 1)),
-    )
-    print("x* =", game.nash_equilibrium().tolist())
+    # Says "compiling ... (first call only)..." as each compilation starts (Newton for
+    # x*, then the closed loop: a few seconds on a first run, less from the cache).
+    with Stopwatch("quickstart", "the closed loop", stream=sys.stdout):
+        game = nx.Game(cost, num_agents=5, dim=2)
+        x_star = game.nash_equilibrium()
+        agents = nx.Agents(
+            order=2, b=1.0, disturbance=nx.disturbance.constant(2), observer_poles=[-2.0, -2.0]
+        )
+        sol = nx.simulate(
+            game,
+            agents,
+            t1=args.t1,
+            graph=nx.Graph.ring(5),
+            w0=jnp.tile(jnp.array([0.5, 0.0]), (5, 1)),
+        )
+        sol.ne_error.block_until_ready()
+    print("x* =", x_star.tolist())
     print("x(t1) =", sol.actions[-1].tolist())
-    print(f"||x(t1) - x*|| = {float(sol.ne_error[-1]):.3e}  ({sol.status})")
+    print(
+        f"||x(0) - x*|| = {float(sol.ne_error[0]):.3e}, ||x(t1) - x*|| = "
+        f"{float(sol.ne_error[-1]):.3e}  ({sol.status})"
+    )
     return 0 if bool(sol.succeeded) else 1
 
 

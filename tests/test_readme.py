@@ -44,13 +44,53 @@ def test_every_python_block_is_checked():
     )
 
 
+def sci(value: float) -> str:
+    """`value` as README writes it: 2.9e-5, 1.2e-2."""
+    return f"{value:.1e}".replace("e-0", "e-").replace("e+00", "")
+
+
 def test_quickstart_runs_and_reaches_the_ne():
     ns = run_through(0)
     sol, x_star = ns["sol"], ns["x_star"]
     assert sol.status == "successful"
-    # "sol.actions[-1]  # ≈ x_star despite the disturbance"
-    np.testing.assert_allclose(np.asarray(sol.actions[-1]), np.asarray(x_star), atol=0.05)
-    assert float(sol.ne_error[-1]) < 0.05 * float(sol.ne_error[0])
+    # "x(150) ≈ x_star despite the disturbance", "‖x(150) − x*‖ = 2.9e-5, from
+    # ‖x(0) − x*‖ = 1.0"
+    np.testing.assert_allclose(np.asarray(sol.actions[-1]), np.asarray(x_star), atol=1e-4)
+    final, start = float(sol.ne_error[-1]), float(sol.ne_error[0])
+    assert final < 1e-4 and float(sol.ts[-1]) == 150.0
+    assert says(f"‖x(150) − x*‖ = {sci(final)}, from ‖x(0) − x*‖ = {start:.1f}")
+    # "at t = 60 the error is still 1.2e-2": on the same trajectory.
+    at_60 = float(np.interp(60.0, np.asarray(sol.ts), np.asarray(sol.ne_error)))
+    assert says(f"at t = 60\nthe error is still {sci(at_60)}") or says(
+        f"at t = 60 the error is still {sci(at_60)}"
+    )
+    # "decays as e^{−0.0667 t}": the rate `nx.certify` proves (block 2 checks it there).
+    assert says("decays as e^{-0.0667 t}")
+
+
+def test_nejax_quickstart_runs_readmes_example():
+    # "`nejax quickstart` runs exactly this": the same horizon (the rest of the
+    # example is written out in `nejax._cli._quickstart`).
+    from nejax import _cli
+
+    t1 = float(re.search(r"t1=([0-9.]+)", BLOCKS[0]).group(1))
+    quickstart = _cli.build_parser().commands["quickstart"]
+    assert quickstart.get_default("t1") == t1
+
+
+def test_nejax_quickstart_says_that_it_compiles(capsys):
+    from nejax import _cli
+
+    with jax.numpy_rank_promotion("allow"):  # README's cost broadcasts `x[i] - x`
+        assert _cli.main(["quickstart", "--t1", "5"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("quickstart: README's example") and "t1 = 5" in lines[0]
+    # Each compilation is announced before it starts, the times after.
+    said = [k for k, line in enumerate(lines) if "compiling the closed loop" in line]
+    done = [k for k, line in enumerate(lines) if line.startswith("quickstart: compiled in")]
+    result = [k for k, line in enumerate(lines) if line.startswith("x* =")]
+    assert said and done and result and said[0] < done[0] < result[0]
+    assert "||x(t1) - x*||" in lines[-1] and "(successful)" in lines[-1]
 
 
 def test_scenario_block_gives_a_ready_scenario():
