@@ -83,7 +83,15 @@ class Box(eqx.Module):
 
 class Ball(eqx.Module):
     """The Euclidean ball $\\{w : \\|w - \\mathrm{center}\\| \\le \\mathrm{radius}\\}$ of
-    initial exosystem states (the norm over all `N q` entries), sampled uniformly.
+    initial exosystem states, sampled uniformly.
+
+    The norm runs over the *live* entries of $w$, those that exist: when agents'
+    exosystems differ in size, the `(N, q)` state pads the smaller ones, and the
+    padded entries (which affect nothing) stay at the centre's values, so the whole
+    radius goes to the live ones. `nejax.montecarlo`, `nejax.tune`, `nejax.worst_case`
+    and the exact mean `QuadraticLoss.expectation` (of `nejax.exact_loss`) pass that
+    mask (`live`) to `sample` and `second_moment`; called without it, those two treat
+    all `N q` entries as live.
 
     **Arguments:**
 

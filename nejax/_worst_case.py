@@ -100,7 +100,13 @@ class WorstCase(eqx.Module):
       otherwise); `start_values`: the loss at each start; `values`: the best loss
       reached from each start; `failures`: loss evaluations that were not finite
       (failed solves, left out); `steps`: ascent steps per start.
-    - `num_vertices`: vertices evaluated (Box paths).
+    - `num_vertices`: the vertices evaluated, all $2^k$ of them (`"vertex_enumeration"`);
+      `None` otherwise (`"vertex_search"` does not count the vertices its ascents
+      visit: see `num_starts`).
+    - `num_starts`: the starts of the search: the greedy one-flip ascents of
+      `"vertex_search"` (the signs of $g$, of the top eigenvectors of $M$ with both
+      signs, and 32 random vertices) or the projected ascents of
+      `"projected_ascent"`; `None` for the exact methods.
     """
 
     exact: bool = eqx.field(static=True)
@@ -115,14 +121,19 @@ class WorstCase(eqx.Module):
     failures: Optional[int] = eqx.field(static=True, default=None)
     steps: Optional[int] = eqx.field(static=True, default=None)
     num_vertices: Optional[int] = eqx.field(static=True, default=None)
+    num_starts: Optional[int] = eqx.field(static=True, default=None)
 
     def __str__(self) -> str:
         kind = "exact" if self.exact else "estimate"
         text = f"worst case ({kind}, {self.method}): loss {float(self.value):.6g}"
         if self.bound is not None and not self.exact:
             text += f" <= max <= {float(self.bound):.6g}"
+        if self.num_vertices is not None:
+            text += f" over all {self.num_vertices} vertices"
         if self.starts is not None:
             text += f" from {self.starts.shape[0]} starts x {self.steps} steps"
+        elif self.num_starts is not None:
+            text += f", the best of {self.num_starts} greedy vertex ascents"
         if self.reason is not None and not np.isfinite(float(self.value)):
             text += f"; {self.reason}"
         return text
@@ -339,7 +350,15 @@ class MaximiserPlan(NamedTuple):
 
     @property
     def num_vertices(self) -> Optional[int]:
+        """The vertices enumerated ($2^k$), or `None` (not an enumeration)."""
         return 2 ** len(self.free) if self.kind == "vertex_enumeration" else None
+
+    @property
+    def num_starts(self) -> Optional[int]:
+        """The greedy ascents of a vertex search (`_search_starts`), or `None`."""
+        if self.kind != "vertex_search":
+            return None
+        return 1 + 2 * min(3, len(self.free)) + _NUM_RANDOM_STARTS
 
 
 def maximiser_plan(W, live: np.ndarray, max_enumeration: int = 16) -> MaximiserPlan:
@@ -382,7 +401,10 @@ def _box_form(quad: QuadraticLoss, W: Box, plan: MaximiserPlan):
     return B, b, at, mid.reshape(shape)
 
 
-def _search_starts(B, b, key, num_random: int = 32):
+_NUM_RANDOM_STARTS = 32
+
+
+def _search_starts(B, b, key, num_random: int = _NUM_RANDOM_STARTS):
     """Greedy-ascent starts: the signs of `b`, of the top three eigenvectors of `B`
     (both signs) and `num_random` random vertices."""
     k = b.shape[0]
@@ -440,15 +462,14 @@ def _box_bound(quad: QuadraticLoss, W: Box, plan: MaximiserPlan) -> Array:
 def _quadratic_maximum(
     quad: QuadraticLoss, W, live: np.ndarray, max_enumeration: int, key
 ):
-    """`(w0, value, bound, method, num_vertices, exact)` for a quadratic loss."""
+    """`(w0, value, bound, plan, exact)` for a quadratic loss."""
     plan = maximiser_plan(W, live, max_enumeration)
     w, value = _quadratic_maximiser_jit(quad, W, plan, key)
     if plan.exact:
-        return w, value, value, plan.kind, plan.num_vertices, True
+        return w, value, value, plan, True
     bound = _box_bound(quad, W, plan)
     exact = bool(float(bound - value) <= 1e-12 * max(1.0, abs(float(bound))))
-    num_starts = 1 + 2 * min(3, len(plan.free)) + 32
-    return w, value, jnp.maximum(bound, value), plan.kind, num_starts, exact
+    return w, value, jnp.maximum(bound, value), plan, exact
 
 
 
@@ -723,7 +744,7 @@ def worst_case(
                 method="not_converged",
                 reason=STATUS_REASONS[status],
             )
-        w, value, bound, name, nv, exact = _quadratic_maximum(
+        w, value, bound, plan, exact = _quadratic_maximum(
             quad, W, live, max_enumeration, key
         )
         return WorstCase(
@@ -731,9 +752,10 @@ def worst_case(
             w0=w,
             value=value,
             bound=bound,
-            method=name,
+            method=plan.kind,
             reason=STATUS_REASONS[status],
-            num_vertices=nv,
+            num_vertices=plan.num_vertices,
+            num_starts=plan.num_starts,
         )
 
     if t1 is None:
@@ -804,6 +826,7 @@ def worst_case(
         values=jnp.asarray(values),
         failures=failures,
         steps=steps,
+        num_starts=int(starts.shape[0]),
     )
 
 

@@ -17,6 +17,7 @@ import scipy.optimize
 from test_exact import random_graph, random_loop, unstable_loop
 
 import nejax as nx
+from nejax import _worst_case
 from nejax._worst_case import ball_maximum, box_vertex_maximum
 
 
@@ -144,7 +145,8 @@ def test_worst_case_is_exact_over_a_box_and_a_ball():
         M, m, c, low.reshape(-1)[live], high.reshape(-1)[live]
     )
     assert result.exact and result.method == "vertex_enumeration"
-    assert result.num_vertices == 2 ** (live.sum() - 1)
+    assert result.num_vertices == 2 ** (live.sum() - 1) and result.num_starts is None
+    assert f"over all {result.num_vertices} vertices" in str(result)
     assert float(result.value) == pytest.approx(want, rel=1e-12)
     np.testing.assert_allclose(np.asarray(result.w0).reshape(-1)[live], w_want)
     mid = (low + high) / 2
@@ -208,6 +210,10 @@ def test_a_large_box_gets_the_best_vertex_found_and_a_bound():
     )
     want, _ = brute_force_box(M, m, c, -np.ones(k), 2.0 * np.ones(k))
     assert result.method == "vertex_search"
+    # It counts its greedy ascents, not vertices: as many as `_search_starts` makes.
+    starts = _worst_case._search_starts(jnp.eye(k), jnp.ones(k), jax.random.key(0))
+    assert result.num_vertices is None and result.num_starts == starts.shape[0]
+    assert f"the best of {result.num_starts} greedy vertex ascents" in str(result)
     assert float(result.value) <= want * (1 + 1e-12)
     assert float(result.bound) >= want * (1 - 1e-12)
     samples = uniform(W, 10_000, quad.m.shape, rng)
@@ -253,6 +259,7 @@ def test_worst_case_on_osnr_beats_monte_carlo():
     assert not result.exact and result.bound is None
     assert result.method == "projected_ascent"
     assert result.starts.shape == (3,) + sc.w0.shape and result.failures == 0
+    assert result.num_starts == 3 and result.num_vertices is None
     w = np.asarray(result.w0)
     assert np.all(w >= np.asarray(W.low) - 1e-12) and np.all(
         w <= np.asarray(W.high) + 1e-12
