@@ -355,6 +355,11 @@ def plot_osnr(
 
     first = next(iter(solutions.values()))
     n_agents = np.asarray(first.x_star).shape[0]
+    if rest_point is not None and np.size(rest_point) != n_agents:
+        raise ValueError(
+            f"`rest_point` must hold one power per channel ({n_agents}), got shape "
+            f"{np.shape(rest_point)}; pass the actions, shape (N,) or (N, 1)."
+        )
     ne_db = decibel(np.asarray(first.x_star)[:, 0])
     rest_db = None if rest_point is None else decibel(np.asarray(rest_point).reshape(-1))
     curves = {}
@@ -465,6 +470,13 @@ def plot_ne_errors(
     """
     from matplotlib.lines import Line2D
 
+    if len(panels) == 0:
+        raise ValueError("`panels` is empty; pass at least one `ErrorPanel`.")
+    if threshold is not None and not threshold > 0:
+        raise ValueError(
+            f"`threshold` must be > 0 (it is drawn on a log axis), got {threshold}; pass "
+            "None for no threshold line."
+        )
     rows = -(-len(panels) // columns)
     fig = _figure(4.4 * columns + 2.4, 2.7 * rows + 0.6)
     axes = fig.subplots(rows, columns, squeeze=False)

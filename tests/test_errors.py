@@ -7,6 +7,7 @@ status and the rest is returned."""
 import re
 import subprocess
 import sys
+import types
 
 import diffrax
 import equinox as eqx
@@ -18,7 +19,7 @@ import optax
 import pytest
 
 import nejax as nx
-from nejax import _cli
+from nejax import _cli, _plot
 
 
 KEY = jax.random.PRNGKey(0)
@@ -31,6 +32,9 @@ RING3 = nx.Graph.ring(3)
 BOX3 = nx.Box(np.zeros((3, 1)), np.ones((3, 1)))
 RING_BATCH = nx.Graph.stack([RING3, RING3])
 W3 = np.zeros((4, 3, 1))
+# What the figures read of a run (no simulation needed to reach their checks).
+RUN3 = types.SimpleNamespace(ts=np.linspace(0.0, 1.0, 3), ne_error=np.ones(3),
+                             x_star=np.ones((3, 1)), actions=np.ones((3, 3, 1)))
 
 
 def _vectorised_cost(i, x):
@@ -372,6 +376,10 @@ CASES = [
     ("scenario sensor order", lambda: nx.scenarios.sensor_network(order=3), ValueError, "`order` must be 1", S),
     ("scenario osnr channels", lambda: nx.scenarios.osnr(num_channels=1), ValueError, "`num_channels` must be an integer >= 2", S),
     ("scenario osnr x0", lambda: nx.scenarios.osnr(x0=1.0), ValueError, "`x0` must lie inside the cost's domain", S),
+    # figures
+    ("plot_osnr rest_point shape", lambda: nx.plot_osnr({"gradient_play": RUN3}, np.ones(3), np.zeros((3, 3)), rest_point=np.ones(4)), ValueError, r"`rest_point` must hold one power per channel \(3\), got shape \(4,\)", S),
+    ("plot_ne_errors no panels", lambda: _plot.plot_ne_errors([]), ValueError, "`panels` is empty", S),
+    ("plot_ne_errors threshold 0", lambda: _plot.plot_ne_errors([_plot.ErrorPanel("a", {"gradient_play": RUN3})], threshold=0.0), ValueError, r"`threshold` must be > 0 \(it is drawn on a log axis\), got 0.0", S),
 ]
 
 
