@@ -1,11 +1,11 @@
 """`nejax reproduce`: every comparison of the paper's Section VI, figures and numbers."""
 
 import argparse
+from collections.abc import Sequence
 import json
 import pathlib
 import sys
 import time
-from collections.abc import Sequence
 from typing import Any, Optional
 
 import numpy as np
@@ -43,30 +43,31 @@ PAPER_FIGURES = {
                      "$P^0$ alone (see the scenario's section)."),
     "sensor_graph": ("Fig. 8", "The communication graph $G_c$ of the sensor network."),
     "sensor_velocity_full": ("Fig. 9", "Velocity-actuated robots, full information: "
-                             "disturbance-free gradient play (solid), disturbed gradient "
+                             "disturbance-free gradient play (wide pale line), disturbed gradient "
                              "play GradDyn (dotted) and AgentFullInfo (dashed)."),
     "sensor_velocity_partial": ("Fig. 10", "Velocity-actuated robots over $G_c$: "
-                                "disturbance-free GradDynPartialInfo (solid), disturbed "
+                                "disturbance-free GradDynPartialInfo (wide pale line), disturbed "
                                 "(dotted) and AgentPartialInfo (dashed)."),
     "sensor_force_full": ("Fig. 11", "Force-actuated robots, full information: "
                           "doubleIntDynDist (dashed) against gradient play with (dotted) "
-                          "and without (solid) the disturbance."),
+                          "and without (wide pale line) the disturbance."),
     "sensor_force_partial": ("Fig. 12", "Force-actuated robots over $G_c$: "
                              "doubleIntDynDistPart (dashed) against gradient play with "
-                             "(dotted) and without (solid) the disturbance."),
+                             "(dotted) and without (wide pale line) the disturbance."),
 }
 # Said of every sensor figure: what each row shows.
 SENSOR_ROWS = (
     " The disturbance acts on the first coordinate only (top row); the second "
     "coordinate (bottom row) is undisturbed and the same under every scheme, so it is "
-    "drawn once (each row's title gives the largest difference between the schemes). "
+    "drawn once (its row's title gives the largest difference between the schemes). "
     "The right-hand panels show where the schemes settle, on their own scale."
 )
 for _stem in PAPER_FIGURES:
     if _stem.startswith("sensor_") and _stem != "sensor_graph":
         PAPER_FIGURES[_stem] = (PAPER_FIGURES[_stem][0], PAPER_FIGURES[_stem][1] + SENSOR_ROWS)
-# Where the sensor figures split their time axis: after the transient.
-SPLIT_AT = {"sensor_velocity_full": 2.0}
+# Where the sensor figures split their time axis, after the transient (the runs of
+# more than 40 s split at 10 s by default).
+SPLIT_AT = {"sensor_velocity_full": 2.0, "sensor_force_full": 6.0}
 
 # What differs from the paper, and why.
 DEVIATIONS = (
@@ -81,11 +82,11 @@ DEVIATIONS = (
     "(0..199, p in 0.2..0.35).",
     "**Sensor graph**: the paper's random graph is not given either; nejax uses the "
     "ring 1-2-3-4-5-1 with chords 1-3 and 2-4 ($\\lambda_2 = 2$).",
-    "**Line conventions**: one convention in every figure (solid: gradient play "
-    "without disturbance, dotted: gradient play with it, dashed: the internal-model "
-    "agents). The paper's text uses it for the velocity-actuated robots but calls the "
-    "dotted lines 'the disturbance-free learning algorithm' for the force-actuated "
-    "ones (Figs. 11-12).",
+    "**Line conventions**: one convention in every figure (solid, wide and pale: "
+    "gradient play without disturbance, dotted: gradient play with it, dashed: the "
+    "internal-model agents). The paper's text uses it for the velocity-actuated "
+    "robots but calls the dotted lines 'the disturbance-free learning algorithm' for "
+    "the force-actuated ones (Figs. 11-12).",
     "**OSNR drawing**: the pilot tones (10-100 kHz) oscillate far faster than a figure "
     "can show, so each channel gets its own panel and gradient play, which keeps "
     "oscillating, is drawn as its min-max band and mean over a 0.1 ms window (one "

@@ -78,11 +78,11 @@ def test_sensor_figure_says_which_coordinate_is_disturbed(sensor_runs):
     assert "every scheme, where they coincide" in labels
     # The dashed internal-model curves lie on top of the wide pale disturbance-free
     # ones, so that both stay visible where they meet.
-    wide = [l for l in axes[0].get_lines() if l.get_linewidth() > 3]
-    dashed = [l for l in axes[0].get_lines() if l.get_linestyle() == "--"]
+    wide = [line for line in axes[0].get_lines() if line.get_linewidth() > 3]
+    dashed = [line for line in axes[0].get_lines() if line.get_linestyle() == "--"]
     assert len(wide) == len(dashed) == 5
-    assert min(l.get_zorder() for l in dashed) > max(l.get_zorder() for l in wide)
-    assert all(l.get_alpha() < 1 for l in wide)
+    assert min(line.get_zorder() for line in dashed) > max(line.get_zorder() for line in wide)
+    assert all(line.get_alpha() < 1 for line in wide)
 
     # Schemes that differ in the second coordinate are all drawn.
     moved = dict(sensor_runs)
@@ -144,7 +144,7 @@ def test_osnr_legend_lists_exactly_what_is_drawn(osnr_runs):
         assert [tuple(np.round(f.get_facecolor()[0][:3], 6)) for f in fills] == [
             tuple(np.round(band, 6))
         ]
-        im = [l for l in ax.get_lines() if l.get_linestyle() == "--"]
+        im = [line for line in ax.get_lines() if line.get_linestyle() == "--"]
         assert len(im) == 1 and len(im[0].get_xdata()) == 401  # raw, every save
 
 

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from nejax import _cli
 import nejax
+from nejax import _cli
 import nejax._scenarios
 
 
