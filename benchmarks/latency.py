@@ -4,10 +4,8 @@ by the first), median of `--repeats` runs.
 
     python benchmarks/latency.py [--repeats 3] [--only NAME ...] [--json out.json]
 
-Library entries enable the cache the documented way (`nx.enable_compilation_cache`
-with `EQX_ON_ERROR=nan`, which keeps equinox's runtime checks out of the compiled
-programs so that JAX can store them); the CLI entries run `nejax ...`, which does
-both by default. Prints a Markdown table and the machine's load.
+Library entries enable the cache the documented way (`nx.enable_compilation_cache`,
+nothing else); the CLI entries run `nejax ...`, which enables it by default. Prints a Markdown table and the machine's load.
 """
 
 import argparse
@@ -100,7 +98,7 @@ CLI = {
 
 def _run_library(name: str, cache: str) -> dict:
     code = PRELUDE + LIBRARY[name] + "\nprint(json.dumps(out))\n"
-    env = dict(os.environ, EQX_ON_ERROR="nan")
+    env = dict(os.environ)
     t = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-c", code, cache], capture_output=True, text=True, env=env

@@ -1,6 +1,7 @@
-"""JAX's persistent compilation cache: compiled closed loops kept on disk, so that a
-new Python process (a second `nejax reproduce`, a restarted notebook) loads them
-instead of compiling again.
+"""The cache of compiled programs: nejax's programs (`nejax._program`) and JAX's
+persistent compilation cache kept on disk, so that a new Python process (a second
+`nejax reproduce`, a restarted notebook) loads them instead of tracing and compiling
+them again.
 
 The command line enables it by default; `nejax --no-cache` or the environment
 variable `NEJAX_NO_CACHE=1` turn it off, and `NEJAX_CACHE_DIR` moves it. Libraries and
@@ -30,20 +31,26 @@ def cache_disabled_by_environment() -> bool:
 
 
 def enable_compilation_cache(
-    path: Union[None, str, os.PathLike] = None, *, min_compile_time: float = 0.2
+    path: Union[None, str, os.PathLike] = None, *, min_compile_time: float = 0.0
 ) -> Path:
-    """Turn on JAX's persistent compilation cache in `path`.
+    """Keep compiled programs in `path`, for this process and the next ones.
 
-    Every program whose compilation takes at least `min_compile_time` seconds is
-    written there; a later process with the same program, jax version and machine
-    loads it instead of compiling. Call it once, early (compilations before the call
-    are not cached).
+    Two stores share the folder. nejax's programs (every solve, Monte-Carlo chunk,
+    tuning step, equilibrium and certificate computation) are exported there under a
+    fingerprint of what defines them (`nejax._program`): a later process with the same
+    costs, structure and package versions loads them without tracing. And JAX's
+    persistent compilation cache keeps the XLA executables, so that loading them
+    compiles nothing either. Nothing else is needed: nejax's programs hold no host
+    callback (equinox's runtime checks are traced as NaNs, after nejax has checked
+    the arguments on the host), so every one of them can be stored. Call it once,
+    early (compilations before the call are not cached).
 
     **Arguments:**
 
     - `path`: the cache folder (default `default_cache_dir()`: `$NEJAX_CACHE_DIR`,
       else `~/.cache/nejax/jax`); created if missing.
-    - `min_compile_time`: the shortest compilation, in seconds, worth caching.
+    - `min_compile_time`: the shortest XLA compilation, in seconds, worth storing
+      (default 0: every one; loading a small program costs milliseconds).
 
     **Returns:** the cache folder.
     """

@@ -297,18 +297,13 @@ def _setup_jax(args: argparse.Namespace) -> None:
     from ._cache import cache_disabled_by_environment
 
     cache = not (getattr(args, "no_cache", False) or cache_disabled_by_environment())
-    if cache and "equinox" not in sys.modules:
-        # JAX cannot store programs holding host callbacks, and equinox implements
-        # its runtime checks as callbacks (diffrax checks save times with them, which
-        # nejax has checked already). With NaN-on-error they leave the programs.
-        os.environ.setdefault("EQX_ON_ERROR", "nan")
     import jax
 
     from ._cache import enable_compilation_cache
 
     jax.config.update("jax_enable_x64", True)
     if cache:
-        enable_compilation_cache(min_compile_time=0.0)
+        enable_compilation_cache()
 
 
 def _quickstart(args: argparse.Namespace) -> int:

@@ -15,7 +15,6 @@ from . import _validate as check
 from ._agent import Agents
 from ._custom_types import Array, Float
 from ._disturbance import Exosystem, observer_gain
-from ._program import program
 
 
 class GainParameters(eqx.Module):
@@ -186,19 +185,52 @@ def agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
     return _agents_from_gains(params, agents.broadcast(leaves[0].shape[0]))
 
 
-@program("nejax.agents_from_gains")
-def _agents_from_gains_program(params: GainParameters, agents: Agents) -> dict:
-    out = traced_agents_from_gains(params, agents)
-    return dict(K=out.K, coefficients=out.coefficients)
-
-
 def _agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
     if check.is_traced((params, agents)):
         return traced_agents_from_gains(params, agents)
-    arrays = _agents_from_gains_program(params, agents)
+    return _host_agents_from_gains(params, agents)
+
+
+def _softplus(x: np.ndarray) -> np.ndarray:
+    return np.logaddexp(0.0, x)
+
+
+def _host_agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
+    """`traced_agents_from_gains` in numpy, on the host (no compiled call): the same
+    poles and time constants, `observer_gain`'s numpy pole placement, the same
+    polynomial products (`tests/test_tune.py` checks the two agree)."""
+    n_a = agents.num_agents
+    dtype = agents.K.dtype
+    K, coefficients = np.array(agents.K), np.array(agents.coefficients)
+    if params.observer is not None:
+        _check_gain_shape("observer", params.observer, (n_a, agents.exosystem_size))
+        poles = -params.margin - _softplus(np.asarray(params.observer))
+        for i in range(n_a):
+            q, n = agents.exosystem_sizes[i], agents.disturbance_dims[i]
+            if q > 0:
+                exo = Exosystem(np.asarray(agents.S[i, :q, :q]), np.asarray(agents.D[i, :n, :q]))
+                K[i, :q, :n] = np.asarray(observer_gain(exo, poles[i, :q]))
+    if params.prediction is not None:
+        _check_gain_shape("prediction", params.prediction, (n_a, agents.max_order - 1))
+        tau = params.margin + _softplus(np.asarray(params.prediction))
+        for i, r in enumerate(agents.orders):
+            poly = np.ones(1)
+            for k in range(r - 1):  # prod_k (1 + tau_k s), lowest power first
+                poly = np.concatenate([poly, [0.0]]) + np.concatenate([[0.0], poly]) * tau[i, k]
+            coefficients[i, : r - 1] = poly[1:]
     return eqx.tree_at(
-        lambda a: (a.K, a.coefficients), agents, (arrays["K"], arrays["coefficients"])
+        lambda a: (a.K, a.coefficients),
+        agents,
+        (check.to_device(K, dtype), check.to_device(coefficients, dtype)),
     )
+
+
+def _check_gain_shape(name: str, value, want: tuple) -> None:
+    if value.shape != want:
+        raise ValueError(
+            f"`params.{name}` has shape {value.shape}, but the agents need {want}; "
+            "build it with `gain_parameters`."
+        )
 
 
 def traced_agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
@@ -207,11 +239,7 @@ def traced_agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
     dtype = agents.K.dtype
     K, coefficients = agents.K, agents.coefficients
     if params.observer is not None:
-        if params.observer.shape != (n_a, agents.exosystem_size):
-            raise ValueError(
-                f"`params.observer` has shape {params.observer.shape}, but the agents "
-                f"need {(n_a, agents.exosystem_size)}; build it with `gain_parameters`."
-            )
+        _check_gain_shape("observer", params.observer, (n_a, agents.exosystem_size))
         poles = observer_poles(params)
         keys = [
             (q, n) if q > 0 else None
@@ -231,12 +259,7 @@ def traced_agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
             ).astype(dtype)
             K = K.at[idx, :q, :n].set(gains)
     if params.prediction is not None:
-        if params.prediction.shape != (n_a, agents.max_order - 1):
-            raise ValueError(
-                f"`params.prediction` has shape {params.prediction.shape}, but the "
-                f"agents need {(n_a, agents.max_order - 1)}; build it with "
-                "`gain_parameters`."
-            )
+        _check_gain_shape("prediction", params.prediction, (n_a, agents.max_order - 1))
         tau = params.margin + jax.nn.softplus(params.prediction)
         for r, idx in _groups(agents.orders).items():
             if r < 2:

@@ -35,6 +35,7 @@ import pickle
 import re
 import tempfile
 import threading
+import time
 import types
 from typing import Any, Optional
 
@@ -299,13 +300,17 @@ def fingerprint(name: str, tree: Any) -> str:
 class ProgramStatistics:
     """What a `Program` did in this process: `traces` (programs built by tracing the
     function), `loaded` (programs loaded from the disk store instead), `stored`
-    (programs written to it), `calls`, and `unstored`, why the last program that
-    could not be stored was not (`None` if all could)."""
+    (programs written to it), `calls`, `trace_seconds` (tracing and lowering) and
+    `compile_seconds` (XLA, or loading from its cache) spent building them, and
+    `unstored`, why the last program that could not be stored was not (`None` if all
+    could)."""
 
     traces: int = 0
     loaded: int = 0
     stored: int = 0
     calls: int = 0
+    trace_seconds: float = 0.0
+    compile_seconds: float = 0.0
     unstored: Optional[str] = None
 
 
@@ -432,13 +437,16 @@ class Program:
             except Unfingerprintable as why:
                 self.stats.unstored = str(why)
         if path is not None and path.exists():
+            start = time.perf_counter()
             loaded = _load(path, structs)
             if loaded is not None:
                 self.stats.loaded += 1
+                self.stats.compile_seconds += time.perf_counter() - start
                 return loaded
         out_box = [None, None]
         flat = self._flat(in_tree, static, out_box)
         self.stats.traces += 1
+        start = time.perf_counter()
         with runtime_checks_as_nan():
             if path is not None:
                 try:
@@ -454,10 +462,18 @@ class Program:
                 else:
                     _save(path, blob, meta)
                     self.stats.stored += 1
+                    traced = time.perf_counter()
+                    self.stats.trace_seconds += traced - start
                     compiled = _load(path, structs)
                     if compiled is not None:
+                        self.stats.compile_seconds += time.perf_counter() - traced
                         return compiled
-            executable = jax.jit(flat).lower(*structs).compile()
+                    start = time.perf_counter()
+            lowered = jax.jit(flat).lower(*structs)
+            traced = time.perf_counter()
+            executable = lowered.compile()
+        self.stats.trace_seconds += traced - start
+        self.stats.compile_seconds += time.perf_counter() - traced
         return _Compiled(executable, out_box[0])
 
 

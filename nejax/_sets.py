@@ -196,11 +196,25 @@ SAMPLE_BLOCK = 256
 """Samples drawn per call of the compiled sampler: any number of samples reuses it."""
 
 
+MAX_SALTS = 4
+"""The most salts `sample_w` folds into its key (one compiled sampler for all)."""
+
+
 def _one_sample(W, key, salt, i, shape, live):
-    if salt is not None:
-        for k in range(salt.shape[0]):
-            key = jax.random.fold_in(key, salt[k])
+    # `salt`: MAX_SALTS integers and how many of them to fold, so that every number
+    # of salts runs the same program.
+    values, count = salt
+    for k in range(MAX_SALTS):
+        key = jnp.where(k < count, jax.random.fold_in(key, values[k]), key)
     return W.sample(jax.random.fold_in(key, i), 1, shape, live)[0]
+
+
+def _salt(salt, xp):
+    salts = [] if salt is None else [int(s) for s in np.ravel(salt)]
+    if len(salts) > MAX_SALTS:
+        raise ValueError(f"`salt` holds at most {MAX_SALTS} integers, got {len(salts)}.")
+    padded = xp.asarray(salts + [0] * (MAX_SALTS - len(salts)), dtype=np.int32)
+    return padded, xp.asarray(len(salts), dtype=np.int32)
 
 
 @program("nejax.sample_w")
@@ -219,7 +233,7 @@ def sample_w(
     `key` and `i` only (not on `num`, nor on how the samples are split), and one
     compiled sampler serves every `num` and every salt of the same length."""
     if is_traced((W, key, live)):
-        salt = None if salt is None else jnp.asarray(salt, jnp.int32).reshape(-1)
+        salt = _salt(salt, jnp)
         return jax.vmap(lambda i: _one_sample(W, key, salt, i, shape, live))(
             jnp.arange(num)
         )
@@ -227,7 +241,7 @@ def sample_w(
         key = jax.random.key_data(key)  # the raw data: the same draws
     key = np.asarray(key)
     live = None if live is None else np.asarray(live, bool)
-    salt = None if salt is None else np.asarray(salt, np.int32).reshape(-1)
+    salt = _salt(salt, np)
     blocks = [
         np.asarray(_sample_block(W, key, salt, np.int32(start), live, shape=tuple(shape)))
         for start in range(0, num, SAMPLE_BLOCK)

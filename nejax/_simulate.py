@@ -5,6 +5,7 @@ from typing import Any, Optional
 import diffrax
 import equinox as eqx
 import jax
+from jax.flatten_util import ravel_pytree
 import jax.numpy as jnp
 import numpy as np
 
@@ -257,19 +258,30 @@ def _solve(
     if divergence_bound is not None:
         bound = divergence_bound * (state_scale(y0) + jnp.max(jnp.abs(x_star)))
     conditions = stop_conditions(loop.game, bound)
+    # The solver carries the state as one flat vector (the same arithmetic, entry by
+    # entry, as the `LoopState`; its program is smaller: one array per stage, not
+    # five).
+    flat0, unravel = ravel_pytree(y0)
     event = None
     if conditions is not None:
         left, beyond = conditions
         event = diffrax.Event(
-            (lambda t, y, args, **kw: left(y), lambda t, y, args, **kw: beyond(y))
+            (
+                lambda t, y, args, **kw: left(unravel(y)),
+                lambda t, y, args, **kw: beyond(unravel(y)),
+            )
         )
+
+    def field(t, y, args):
+        return ravel_pytree(loop.vector_field(t, unravel(y)))[0]
+
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(loop.vector_field),
+        diffrax.ODETerm(field),
         solver,
         t0,
         t1,
         dt0,
-        y0,
+        flat0,
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
         max_steps=max_steps,
@@ -280,7 +292,8 @@ def _solve(
     outcome = outcome_code(sol.result, sol.event_mask if event is not None else None)
     x0_ok = initial_actions_ok(loop.game, y0)
     solution = solution_from_states(
-        loop, sol.ts, sol.ys, x_star, sol.result, sol.stats, outcome=outcome
+        loop, sol.ts, jax.vmap(unravel)(sol.ys), x_star, sol.result, sol.stats,
+        outcome=outcome,
     )
     return solution_to_plain(solution), x0_ok
 

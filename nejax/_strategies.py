@@ -20,6 +20,7 @@ from ._closed_loop import (
     stop_conditions,
 )
 from ._custom_types import Array
+from ._exact import is_quadratic
 from ._game import cost_values, Game
 from ._graph import algebraic_connectivity, Graph
 from ._linear import (
@@ -503,6 +504,13 @@ def resolve_method(method, loop, template, solver, state_size, max_linear_size, 
         return "linear"
     if method != "auto":
         return method
-    if not fixed_step and state_size <= max_linear_size and is_affine(loop, template):
+    # The loop reads the game's gradients, so it can only be affine for a quadratic
+    # game: that check is the smaller program (and `tune` shares it).
+    if (
+        not fixed_step
+        and state_size <= max_linear_size
+        and is_quadratic(loop.game)
+        and is_affine(loop, template)
+    ):
         return "linear"
     return "vmap" if implicit else "batched"

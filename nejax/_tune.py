@@ -534,19 +534,17 @@ class _Problem:
 def _update_function(optimizer):
     # Run eagerly, op by op: each operation compiles once per shape, whatever the
     # optimiser's hyper-parameters (a jitted update would hold the learning rate as
-    # a constant, and compile again for every other one).
+    # a constant, and compile again for every other one). The finiteness check is
+    # numpy's, on the host.
     def update(params, opt_state, value, grads):
-        leaves = jax.tree_util.tree_leaves(grads)
-        finite = jnp.isfinite(value) & jnp.all(
-            jnp.stack([jnp.all(jnp.isfinite(g)) for g in leaves])
+        leaves = [np.asarray(g) for g in jax.tree_util.tree_leaves(grads)]
+        finite = bool(np.isfinite(np.asarray(value))) and all(
+            bool(np.all(np.isfinite(g))) for g in leaves
         )
-        grads = jax.tree_util.tree_map(lambda g: jnp.where(finite, g, 0.0), grads)
+        if not finite:
+            return params, opt_state, True
         updates, new_state = optimizer.update(grads, opt_state, params)
-        new_params = eqx.apply_updates(params, updates)
-        keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
-        new_params = jax.tree_util.tree_map(keep, new_params, params)
-        new_state = jax.tree_util.tree_map(keep, new_state, opt_state)
-        return new_params, new_state, ~finite
+        return eqx.apply_updates(params, updates), new_state, False
 
     return update
 
@@ -576,8 +574,10 @@ def _optimise(engine, params0, settings: dict, bar) -> _Run:
             checked.append((s + 1, engine.validate(params), params))
         bar.set_postfix(loss=f"{float(value):.4g}", failed=int(failed), refresh=False)
         bar.update(1)
-    # Every call above has the same structure: the loss compiled at most once.
-    assert engine.program.stats.traces - traces <= 1
+    # Every call above has the same structure: the loss compiled at most once (twice
+    # for forward sensitivities: one system for the batch, one trajectory at a time
+    # after a failure).
+    assert engine.program.stats.traces - traces <= 2
     return _Run(history, failures, skipped, checked)
 
 

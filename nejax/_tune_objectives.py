@@ -23,7 +23,7 @@ from ._tune_compiled import (
     params_from_dict,
 )
 from ._tune_data import derive_key
-from ._tune_forward import forward_loss_and_grad
+from ._tune_forward import _forward, forward_loss_and_grad
 from ._worst_case import _unit_map, maximiser_plan
 
 
@@ -65,9 +65,7 @@ class _SimulatedMean:
         self.size = self.w_first.shape[0]
         self.ones = np.ones(self.size, self.w_first.dtype)
         self.gradient = problem.gradient
-        self.program = (
-            forward_loss_and_grad if self.gradient == "forward" else _loss_and_grad
-        )
+        self.program = _forward if self.gradient == "forward" else _loss_and_grad
 
     def _loss_and_grad(self, params, w0s, weights, g):
         p = self.p

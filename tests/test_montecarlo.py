@@ -329,10 +329,10 @@ def test_a_parameter_sweep_matches_single_runs_and_compiles_once():
             np.testing.assert_allclose(single.final_ne_error, sweep.final_ne_error[k:k + 1],
                                        rtol=0, atol=atol)
         # Other prices, same structure: no new compilation.
-        before = _strategies.run_chunk._cached._cache_size()
+        before = _strategies.run_chunk.num_compiled
         nx.montecarlo(base, agents, nx.Box(-1.0, 1.0), 6, params={"a": prices + 0.5},
                       method=method, **options)
-        assert _strategies.run_chunk._cached._cache_size() == before
+        assert _strategies.run_chunk.num_compiled == before
 
 
 def test_a_fixed_step_converges_to_the_exact_path_and_reuses_the_compilation(

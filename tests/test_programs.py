@@ -285,3 +285,26 @@ def test_a_second_process_loads_the_programs(tmp_path):
     other = _child(tmp_path, 2.0)
     assert other["traces"]["nejax.simulate"] == 1
     assert other["ne"] != cold["ne"]
+
+
+def test_gains_on_the_host_equal_the_traced_map():
+    """`agents_from_gains` on concrete gains runs in numpy (no compiled call); it is
+    the traced map's arithmetic."""
+    import equinox as eqx
+
+    from nejax import _gains
+
+    agents = nx.Agents(
+        order=[1, 2, 3], coefficients=[[], [1.5], [3.0, 2.0]],
+        disturbance=[nx.disturbance.sinusoid(1.0), nx.disturbance.constant(2), None],
+        observer_poles=[[-1.0, -2.0], [-3.0, -4.0], None],
+    )
+    params = nx.gain_parameters(agents)
+    params = eqx.tree_at(
+        lambda p: (p.observer, p.prediction), params,
+        (params.observer + 0.3, params.prediction - 0.2),
+    )
+    host = _gains._host_agents_from_gains(params, agents)
+    traced = jax.jit(_gains.traced_agents_from_gains)(params, agents)
+    np.testing.assert_allclose(host.K, traced.K, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(host.coefficients, traced.coefficients, rtol=1e-12, atol=1e-14)
