@@ -241,7 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("tune", "tune observer and prediction gains by gradient descent")
     p.add_argument("scenario", choices=NAMES, metavar="SCENARIO", help=f"one of {scenarios}")
-    p.add_argument("--steps", type=integer(0), default=100, help="optimiser steps")
+    # No zero: a run with no step would compile and validate for nothing.
+    p.add_argument("--steps", type=integer(1), default=100, help="optimiser steps")
     p.add_argument("--out", default="results/tune", help="output folder (tune.json, tune.png)")
     p.add_argument("--seed", type=integer(0), default=0, help="PRNG seed")
     p.add_argument("--lr", type=positive_float, default=0.1, help="Adam learning rate")

@@ -270,7 +270,13 @@ class ClosedLoop(eqx.Module):
         - `x0`: actions, of the game's profile shape.
         - `v0`: derivatives, shape `(r_max - 1, *profile_shape)`: `v0[k-1]` is
           $x^{(k)}(0)$ (entries beyond an agent's order are ignored).
-        - `xi0`: observer states, shape `(N, q)`.
+        - `xi0`: observer states $\\xi_i(0)$, shape `(N, q)`, or `"zero_estimate"` for
+          $\\xi_i(0) = -K_i v_i^{r-1}(0)$, a zero initial disturbance estimate
+          $\\hat d_i(0) = D_i(K_i v_i^{r-1}(0) + \\xi_i(0)) = 0$ (the agent knows nothing
+          of $w_i(0)$; the scenarios start so). The default $\\xi_i(0) = 0$ is a zero
+          estimate only when the top state $v_i^{r-1}(0)$ is zero: for order-1 agents
+          the top state is the action, so with $x_0 \\ne 0$ the observer starts at the
+          estimate $D_i K_i x_{0,i}$.
         - `estimates0`: partial information only, shape `(N, *profile_shape)`; entry `i`
           is agent `i`'s initial estimate of the profile (own block unused).
         - `w0`: the exosystem states $w_i(0)$, shape `(N, q)`: row `i` is agent `i`'s,
@@ -290,6 +296,14 @@ class ClosedLoop(eqx.Module):
             raise ValueError(
                 "`estimates0` is for partial information; pass a `graph` or drop it."
             )
+        zero_estimate = isinstance(xi0, str)
+        if zero_estimate:
+            if xi0 != "zero_estimate":
+                raise ValueError(
+                    f"`xi0` must be None, an array of shape (N, q) or 'zero_estimate', "
+                    f"got {xi0!r}."
+                )
+            xi0 = None
         if w0 is not None and isinstance(w0, (list, tuple)):
             w0 = _per_agent_exosystem_states(w0, agents.exosystem_sizes, q)
         if x0 is not None and not _is_traced(x0):
@@ -319,10 +333,19 @@ class ClosedLoop(eqx.Module):
         estimates = None
         if self.graph is not None:
             estimates = game.to_flat(value("estimates0")).reshape(n_agents, n)
+        observer = value("xi0")
+        if zero_estimate:
+            # xi(0) = -K v^{r-1}(0): the estimate K v^{r-1} + xi starts at zero.
+            traced = traced or _is_traced(agents.K)
+            xp = jnp if traced else np
+            _, _, top_sel, _ = self._order_structure()
+            chain = xp.concatenate([actions[:, None, :], v], axis=1)
+            top = xp.einsum("nk,nkm->nm", top_sel, chain)
+            observer = -xp.einsum("nqm,nm->nq", xp.asarray(agents.K), top).astype(dtype)
         state = LoopState(
             actions=actions,
             derivatives=v,
-            observer=value("xi0"),
+            observer=observer,
             estimates=estimates,
             exosystem=value("w0"),
         )

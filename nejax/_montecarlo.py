@@ -147,7 +147,9 @@ def montecarlo(
       domain: evaluating every cost at every save time costs more than the
       trajectories themselves).
     - `x0`, `v0`, `xi0`, `estimates0`: initial conditions shared by all trajectories
-      (see `ClosedLoop.initial_state`).
+      (see `ClosedLoop.initial_state`); `xi0="zero_estimate"` starts every observer
+      at a zero disturbance estimate, $\\xi_i(0) = -K_i v_i^{r-1}(0)$, as in
+      `simulate`.
     - `x_star`: the Nash equilibrium (default `game.nash_equilibrium()`); with
       `params`, one per parameter set, shape `(P, *profile)`.
     - `params`: a batch of game parameters, a pytree like `game.params` whose

@@ -66,7 +66,10 @@ def simulate(
     - `graph`: the communication graph for partial information; `None` (default) for
       full information.
     - `x0`, `v0`, `xi0`, `estimates0`, `w0`: initial conditions, zero by default; see
-      `ClosedLoop.initial_state` for their shapes. `w0` is the unknown initial state
+      `ClosedLoop.initial_state` for their shapes. `xi0="zero_estimate"` starts every
+      observer at a zero disturbance estimate, $\\xi_i(0) = -K_i v_i^{r-1}(0)$; the
+      default $\\xi(0) = 0$ is one only when the top states $v_i^{r-1}(0)$ are zero
+      (order-1 agents: the actions). `w0` is the unknown initial state
       $w(0)$ of the exosystems: shape `(N, q)`, row `i` agent `i`'s $w_i(0)$ with
       `q` the largest exosystem size (rows of smaller exosystems zero-padded), or a
       list of `N` arrays of sizes $q_i$ (padded for you).

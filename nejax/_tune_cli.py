@@ -91,9 +91,6 @@ def run_tune(args: argparse.Namespace) -> int:
     )
 
     def trajectories(agents):
-        loop = nx.ClosedLoop(sc.game, agents, sc.graph)
-        xi0 = loop.observer_error(loop.initial_state(sc.x0, estimates0=sc.estimates0))
-
         def one(w0):
             sol = nx.simulate(
                 sc.game,
@@ -101,7 +98,7 @@ def run_tune(args: argparse.Namespace) -> int:
                 t1=problem["t1"],
                 graph=sc.graph,
                 x0=sc.x0,
-                xi0=xi0,
+                xi0="zero_estimate",
                 estimates0=sc.estimates0,
                 w0=w0,
                 x_star=sc.x_star,
@@ -188,4 +185,4 @@ def run_tune(args: argparse.Namespace) -> int:
         f"{report['validation_after']:.5g} ({100 * report['improvement']:.1f} % lower) "
         f"after {args.steps} steps; wrote {out / 'tune.json'} and {out / 'tune.png'}"
     )
-    return 0 if report["skipped_steps"] < int(args.steps) or int(args.steps) == 0 else 1
+    return 0 if report["skipped_steps"] < int(args.steps) else 1

@@ -13,7 +13,6 @@ import numpy as np
 
 from . import _validate as check
 from ._agent import Agents, structural_internal_model
-from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike
 from ._exact import (
     _expectation,
@@ -45,18 +44,8 @@ from ._worst_case import _combined, _unit_map, ascent_update, quadratic_maximise
 
 def _simulated_loss(agents, game, w0, graph, loss_fn, options):
     """`(loss, ok)` of one simulation from `w0` on `graph`."""
-    options = dict(options)
-    xi0 = options.pop("xi0", None)
-    if isinstance(xi0, str):  # "zero_estimate": xi(0) = -K v^{r-1}(0) for these K
-        loop = ClosedLoop(game, agents, graph)
-        xi0 = loop.observer_error(
-            loop.initial_state(
-                options.get("x0"),
-                v0=options.get("v0"),
-                estimates0=options.get("estimates0"),
-            )
-        )
-    sol = simulate(game, agents, graph=graph, w0=w0, xi0=xi0, throw=False, **options)
+    # `xi0="zero_estimate"` is xi(0) = -K v^{r-1}(0) for these agents' K.
+    sol = simulate(game, agents, graph=graph, w0=w0, throw=False, **options)
     value = jnp.asarray(loss_fn(sol))
     return value, sol.succeeded & jnp.isfinite(value)
 

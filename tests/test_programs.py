@@ -308,3 +308,26 @@ def test_gains_on_the_host_equal_the_traced_map():
     traced = jax.jit(_gains.traced_agents_from_gains)(params, agents)
     np.testing.assert_allclose(host.K, traced.K, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(host.coefficients, traced.coefficients, rtol=1e-12, atol=1e-14)
+
+
+def test_zero_estimate_is_one_meaning_everywhere(x_star):
+    """`xi0="zero_estimate"` is xi(0) = -K v^{r-1}(0) in `simulate`, `montecarlo` and
+    `exact_loss` alike: the disturbance estimate starts at zero."""
+    agents = _agents()
+    K = np.asarray(agents.broadcast(N).K)
+    explicit = -np.einsum("nqm,nm->nq", K, X0)
+    kw = dict(t1=4.0, graph=nx.Graph.ring(N), x0=X0, x_star=x_star, w0=W0)
+    named = nx.simulate(GAME, agents, xi0="zero_estimate", **kw)
+    given = nx.simulate(GAME, agents, xi0=explicit, **kw)
+    np.testing.assert_array_equal(named.ne_error, given.ne_error)
+    np.testing.assert_allclose(named.disturbance_estimate[0], 0.0, atol=1e-15)
+    W = np.stack([W0, 2 * W0])
+    mc = dict(t1=4.0, graphs=nx.Graph.ring(N), x0=X0, x_star=x_star, progress=False, method="vmap")
+    a = nx.montecarlo(GAME, agents, W, xi0="zero_estimate", **mc)
+    b = nx.montecarlo(GAME, agents, W, xi0=explicit, **mc)
+    np.testing.assert_array_equal(a.final_ne_error, b.final_ne_error)
+    # A quadratic game's exact loss.
+    quad = nx.Game(lambda i, x: (x[i, 0] - 1.0) ** 2 + 0.3 * x[i, 0] * jnp.sum(x[:, 0]), num_agents=N)
+    e_named = nx.exact_loss(quad, agents, nx.Graph.ring(N), x0=X0, xi0="zero_estimate")
+    e_given = nx.exact_loss(quad, agents, nx.Graph.ring(N), x0=X0, xi0=explicit)
+    assert float(e_named(W0)) == pytest.approx(float(e_given(W0)), rel=1e-12)
