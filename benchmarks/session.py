@@ -77,7 +77,7 @@ def traces():
 def phase(name, fn, varies=None):
     c0, t0, tr0 = compiles[0], time.perf_counter(), traces()
     out = fn()
-    jax.block_until_ready(jax.tree_util.tree_leaves(out))
+    jax.block_until_ready([x for x in jax.tree_util.tree_leaves(out) if isinstance(x, jax.Array)])
     phases.append(dict(name=name, seconds=time.perf_counter() - t0,
                        compiles=compiles[0] - c0, traces=traces() - tr0, varies=varies))
     return out
@@ -105,7 +105,8 @@ t1, t1_tune = 20.0, 10.0
 """
 
 SENSOR = """
-sc = nx.scenarios.get("sensor_force_partial")
+# Building the scenario solves its Nash equilibrium: that is the first phase here.
+sc = phase("nash_equilibrium (the scenario)", lambda: nx.scenarios.get("sensor_force_partial"))
 game, graph, N = sc.game, sc.graph, sc.game.num_agents
 other_graph = nx.Graph.complete(N)
 agents = sc.agents["internal_model"]
@@ -122,6 +123,8 @@ t1, t1_tune = 40.0, 20.0
 SESSION = """
 key = jax.random.PRNGKey(0)
 x_star = phase("nash_equilibrium", lambda: game.nash_equilibrium())
+if phases[0]["name"] != "nash_equilibrium":  # the scenario's, measured already
+    phases.pop()
 sim = dict(t1=t1, graph=graph, x0=x0, x_star=x_star)
 phase("simulate", lambda: nx.simulate(game, agents, w0=w0, **sim).ne_error)
 phase("simulate, another w0", lambda: nx.simulate(game, agents, w0=0.5 * w0, **sim).ne_error, "simulate")

@@ -167,11 +167,28 @@ def _widgets_available() -> bool:
 def progress_bar(*, total: int, desc: str, enabled: bool, **kwargs):
     """A tqdm bar, or a silent stand-in when `enabled` is false. In a notebook: tqdm's
     widget when ipywidgets is installed, else a plain text bar (not `tqdm.auto`,
-    which warns without ipywidgets); in a terminal, the text bar on stderr."""
+    which warns without ipywidgets); in a terminal, the text bar on stderr. Its
+    `write` prints a line above the bar, in the bar's own stream, so that a notebook
+    shows one block: the messages, then the bar (no bar fragments between them)."""
     if not enabled:
         return _NoBar()
     if in_notebook() and _widgets_available():
         from tqdm.notebook import tqdm
-    else:
-        from tqdm.std import tqdm
-    return tqdm(total=total, desc=desc, **kwargs)
+
+        return tqdm(total=total, desc=desc, **kwargs)
+    from tqdm.std import tqdm
+
+    return _TextBar(tqdm(total=total, desc=desc, file=sys.stderr, **kwargs))
+
+
+class _TextBar:
+    """A text tqdm bar whose `write` goes to the bar's stream (stderr)."""
+
+    def __init__(self, bar):
+        self._bar = bar
+
+    def __getattr__(self, name):
+        return getattr(self._bar, name)
+
+    def write(self, text: str) -> None:
+        self._bar.write(text, file=sys.stderr)

@@ -23,19 +23,32 @@ its exact maximum (`nejax._worst_case.quadratic_maximiser`; the gradient is the
 loss's at the maximiser, Danskin). The ITAE and the terminal error have no such form:
 they are simulated, as is every validation.
 
-**Simulated losses.** Gradients flow through `diffrax.diffeqsolve` with the adjoint
-given to `tune` (default `diffrax.RecursiveCheckpointAdjoint()`, the exact gradient of
-the discretised solve). `benchmarks/tune_adjoint.py` measures one value-and-gradient on
-the order-2 sensor network in partial information (8 disturbances, horizon 20, 101
-saves, Tsit5, rtol = atol = 1e-8; 2-core CPU shared with other jobs, so compile times
-are inflated): `RecursiveCheckpointAdjoint` 0.12 s per call, 3.8 MB of XLA temporary
-memory, 44 s to compile; `BacksolveAdjoint` 0.56 s, 1.2 MB, 53 s; the two gradients
-agree to a relative 1.3e-8. Backsolve integrates the adjoint ODE backwards (about 4.5
-times the time here) and its memory does not grow with the number of steps, while
-checkpointing stores states; at nejax's sizes memory is no constraint, so the default
-is the faster, exact one. Pass `adjoint=diffrax.BacksolveAdjoint()` for very long
-horizons or large batches. `benchmarks/tune_exact.py` compares the exact and the
-simulated step (`benchmarks/RESULTS.md`, "Exact and robust tuning").
+**Simulated losses.** The gradient of a simulated loss comes one of two ways
+(`gradient=`, stated in `TuneResult.gradient`):
+
+- `"forward"`: forward sensitivities integrated with the closed loop
+  (`nejax._tune_forward`): one solve of the state and its $P$ derivatives, the
+  gradient of the continuous loop to the solver's tolerance. Its program is one
+  solve, so it compiles in about the time of a `simulate` (the reverse mode's
+  adjoint through diffrax's checkpointed loop traced 3-5 times as long here), and
+  with the $P$ of nejax's gains (up to tens) a step costs a few times a simulation.
+  `"auto"` takes it for the built-in losses, up to
+  `nejax._tune_compiled.FORWARD_MAX_PARAMETERS` parameters, when no `adjoint` is
+  given; `benchmarks/session.py` measures it.
+- `"reverse"`: through `diffrax.diffeqsolve` with the adjoint given to `tune`
+  (default `diffrax.RecursiveCheckpointAdjoint()`, the exact gradient of the
+  discretised solve), for any loss, a callable included. `benchmarks/tune_adjoint.py`
+  measures one value-and-gradient on the order-2 sensor network in partial
+  information (8 disturbances, horizon 20, 101 saves, Tsit5, rtol = atol = 1e-8; 2-core
+  CPU shared with other jobs, so compile times are inflated):
+  `RecursiveCheckpointAdjoint` 0.12 s per call, 3.8 MB of XLA temporary memory, 44 s
+  to compile; `BacksolveAdjoint` 0.56 s, 1.2 MB, 53 s; the two gradients agree to a
+  relative 1.3e-8. Pass `adjoint=diffrax.BacksolveAdjoint()` for very long horizons
+  or large batches.
+
+Both agree to the solver's tolerance (`tests/test_programs.py`).
+`benchmarks/tune_exact.py` compares the exact and the simulated step
+(`benchmarks/RESULTS.md`, "Exact and robust tuning").
 """
 
 from collections.abc import Callable
@@ -263,7 +276,10 @@ def tune(
       `.sample(key, n, shape)` method, drawing `batch_size` per step; samplers are
       redrawn each step unless `resample=False`.
     - `steps`: the number of optimiser steps.
-    - `key`: a PRNG key for the samplers.
+    - `key`: a PRNG key for the samplers: step `s`'s training batch is drawn from
+      `fold_in(fold_in(key, 0), s)` (sample `i` of it from one more `fold_in` by `i`,
+      as `montecarlo` draws), the held-out $w(0)$ from `fold_in(key, 1)`, the
+      candidates of a simulated worst case from `fold_in(key, 2)`.
     - `t1`: the horizon; the loss is on $[0, t_1]$ (exact or simulated).
     - `graphs`: `None` (full information), a `Graph`, a `Graph.stack` batch (the loss
       averages over every graph) or a callable `key -> Graph` batch (redrawn like
@@ -343,8 +359,8 @@ def tune(
     )
     try:
         with watch:
-            watch.say(_describe(kind, settings))
             problem = _Problem(game, agents, W, graphs, validation, key, settings)
+            watch.say(_describe(kind, settings, problem.gradient))
             engine = _ENGINES[kind, settings["objective"] == "worst"](problem, settings)
             run = _optimise(engine, problem.params0, settings, bar)
     finally:
@@ -444,7 +460,7 @@ def _default_inner_optimizer() -> optax.GradientTransformation:
     return optax.adam(0.1)
 
 
-def _describe(kind: str, settings: dict) -> str:
+def _describe(kind: str, settings: dict, gradient: str) -> str:
     objective, loss = settings["objective"], settings["loss"]
     name = repr(loss) if isinstance(loss, str) else "a callable loss"
     t1 = float(settings["options"]["t1"])
@@ -454,7 +470,12 @@ def _describe(kind: str, settings: dict) -> str:
             "step, no simulation in the gradient)"
         )
     else:
-        how = f"the simulated {name} on [0, {t1:g}] (gradients through diffrax)"
+        by = (
+            "forward sensitivities integrated with the loop"
+            if gradient == "forward"
+            else "reverse mode through diffrax"
+        )
+        how = f"the simulated {name} on [0, {t1:g}] (gradient by {by})"
     inner = {
         "mean": "the mean over a batch of w(0)",
         "expected": "the exact expectation over W",
