@@ -43,6 +43,15 @@ _EXPORTS = {
         "integral_time_squared_error",
         "terminal_error",
     ),
+    "_law": (
+        "AbstractLaw",
+        "Context",
+        "Measured",
+        "NotTunable",
+        "Plant",
+        "PlantState",
+        "Received",
+    ),
     "_lyapunov": ("solve_lyapunov",),
     "_linear_response": (
         "frequency_response",
@@ -62,7 +71,7 @@ _EXPORTS = {
     "_tune_compiled": ("tuning_loss_and_grad",),
     "_worst_case": ("worst_case", "WorstCase"),
 }
-_SUBPACKAGES = ("disturbance", "scenarios")
+_SUBPACKAGES = ("disturbance", "laws", "scenarios")
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 
 __all__ = sorted(_WHERE, key=str.lower) + list(_SUBPACKAGES) + ["__version__"]

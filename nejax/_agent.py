@@ -12,6 +12,14 @@ import numpy as np
 from . import _validate as check
 from ._custom_types import Array, Bool, Float
 from ._disturbance import Exosystem, observer_gain
+from ._law import (
+    AbstractLaw,
+    Context,
+    Measured,
+    plant_from_arrays,
+    PlantState,
+    Received,
+)
 
 
 def _per_agent(value: Any, is_single) -> Optional[list]:
@@ -62,8 +70,9 @@ def check_prediction_coefficients(order: int, c: np.ndarray, where: str) -> None
         )
 
 
-class Agents(eqx.Module):
-    """The agents' dynamics and learning-law parameters.
+class Agents(AbstractLaw):
+    """The agents' dynamics and learning-law parameters: the paper's law, one
+    `nejax.AbstractLaw`.
 
     Agent `i` is an $r_i$-th order integrator $x_i^{(r_i)} = u_i + d_i$ with
     disturbance $d_i = D_i w_i$, $\\dot w_i = S_i w_i$, running the law of the paper
@@ -264,6 +273,85 @@ class Agents(eqx.Module):
             return None
         q, n = self.exosystem_sizes[i], self.disturbance_dims[i]
         return Exosystem(self.S[i, :q, :q], self.D[i, :n, :q])
+
+    @property
+    def plant(self):
+        """The agents' `nejax.Plant`: their orders and exosystems."""
+        return plant_from_arrays(
+            self.orders, self.disturbance_dims, self.exosystem_sizes, self.S, self.D
+        )
+
+    # The paper's law as an `AbstractLaw`: its state is the `LoopState`'s
+    # `(observer, estimates)` (see `ClosedLoop`).
+
+    def init(self, ctx: Context, plant: PlantState, given):
+        raise NotImplementedError("`ClosedLoop.initial_state` builds the paper's law's state")
+
+    def _chain_terms(self, plant: PlantState):
+        """`(prediction, sigma, top state, divisor)` of every agent."""
+        orders = np.asarray(self.orders)
+        r = self.max_order
+        k = np.arange(r)
+        pred_mask = k[None, :] < orders[:, None]
+        sigma_mask = (k[None, :] >= 1) & (k[None, :] < orders[:, None])
+        top_sel = (k[None, :] == (orders[:, None] - 1)).astype(float)
+        z = plant.chain
+        c = jnp.concatenate(
+            [jnp.ones(self.coefficients.shape[:1] + (1,), self.coefficients.dtype), self.coefficients],
+            axis=1,
+        )
+        # sigma_i = v^1 + c_1 v^2 + ... + c_{r-2} v^{r-1}: coefficient of z_k is c_{k-1}.
+        c_shifted = jnp.concatenate([jnp.zeros_like(c[:, :1]), c[:, :-1]], axis=1)
+        pred = jnp.einsum("nk,nkm->nm", jnp.where(pred_mask, c, 0.0), z)
+        sigma = jnp.einsum("nk,nkm->nm", jnp.where(sigma_mask, c_shifted, 0.0), z)
+        top = jnp.einsum("nk,nkm->nm", top_sel, z)
+        divisor = jnp.sum(c * top_sel, axis=1)
+        return pred, sigma, top, divisor
+
+    def message(self, ctx: Context, t, state, plant: PlantState):
+        """Full information: every agent's prediction $\\gamma_i$, `(N, m)`; partial
+        information: its estimates $\\boldsymbol{\\gamma}^i$ with its own block its
+        real prediction, `(N, n)`."""
+        pred = self._chain_terms(plant)[0]
+        if not ctx.partial_information:
+            return pred
+        _, estimates = state
+        return jnp.where(ctx.own_block_mask(), ctx.flat(pred)[None, :], estimates)
+
+    def evaluation_points(self, ctx, t, state, plant, received: Received, profile):
+        """Agent $i$ evaluates its gradient at $\\boldsymbol{\\gamma}^i$ (partial
+        information) or at every agent's prediction (full information)."""
+        if ctx.partial_information:
+            return self.message(ctx, t, state, plant)
+        flat = ctx.flat(received.all)
+        return jnp.broadcast_to(flat, (ctx.num_agents, ctx.num_actions))
+
+    def rhs(self, ctx, t, state, plant, measured: Measured, received: Received):
+        """$u_i = -\\nabla_iJ_i(\\boldsymbol{\\gamma}^i) - \\sigma_i / c_{r-1} - R_i e_i
+        - D_i(K_i v_i^{r-1} + \\xi_i)$, the observer and the estimates."""
+        observer, _ = state
+        _, sigma, top, divisor = self._chain_terms(plant)
+        if ctx.partial_information:
+            e = received.laplacian
+            consensus_own = ctx.own_entries(e)
+            estimates_dot = -jnp.where(ctx.own_block_mask(), 0.0, e)
+        else:
+            consensus_own = jnp.zeros_like(plant.actions)
+            estimates_dot = None
+        feedback = measured.gradient + sigma / divisor[:, None] + consensus_own
+        # `internal_model` is data (one program for both): without it the observer
+        # is frozen and its estimate is not fed back.
+        internal_model = jnp.asarray(self.internal_model)
+        zeta = jnp.einsum("nqm,nm->nq", self.K, top) + observer
+        estimate = jnp.einsum("nmq,nq->nm", self.D, zeta)
+        u = -feedback - jnp.where(internal_model, estimate, 0.0)
+        observer_dot = jnp.where(
+            internal_model,
+            jnp.einsum("nqp,np->nq", self.S, zeta)
+            + jnp.einsum("nqm,nm->nq", self.K, feedback),
+            0.0,
+        )
+        return (observer_dot, estimates_dot), u
 
     def broadcast(self, num_agents: int) -> "Agents":
         """The same parameters repeated for `num_agents` agents."""

@@ -114,7 +114,10 @@ class Certificate(eqx.Module):
     - `stable`: `abscissa < 0`; `global_verdict`: the verdict holds for every initial
       condition (the loop is linear: `exact`).
     - `x_star`: the Nash equilibrium linearised at; `internal_model`,
-      `partial_information`: the configuration.
+      `partial_information`: the configuration; `law`: the law's class name. The
+      paper's condition (`condition_margin`, `condition_holds`) and the observer
+      checks (`agents`) are the paper's law's: for another law they are NaN, `None`
+      and empty, and the spectrum is that of the whole loop (its own coordinates).
     """
 
     exact: bool
@@ -127,7 +130,7 @@ class Certificate(eqx.Module):
     lambda2: Optional[float]
     condition_theta: float
     condition_margin: float
-    condition_holds: bool
+    condition_holds: Optional[bool]
     agents: tuple[AgentCheck, ...]
     spectrum: np.ndarray
     game_spectrum: np.ndarray
@@ -139,6 +142,7 @@ class Certificate(eqx.Module):
     x_star: np.ndarray
     internal_model: bool
     partial_information: bool
+    law: str = "Agents"
 
     @property
     def rate(self) -> float:
@@ -189,7 +193,16 @@ class Certificate(eqx.Module):
             ("theta (Lipschitz of F)", f"{self.theta:.6g}"),
             ("theta of extended F", f"{self.theta_extended:.6g}"),
         ]
-        if self.partial_information:
+        if self.condition_holds is None:
+            if self.partial_information:
+                rows.append(("lambda2(L)", f"{self.lambda2:.6g}"))
+            rows.append(
+                (
+                    "paper's condition",
+                    f"not applicable: it is the paper's law's, and the law is {self.law}",
+                )
+            )
+        elif self.partial_information:
             rows += [
                 ("lambda2(L)", f"{self.lambda2:.6g}"),
                 (
@@ -538,10 +551,50 @@ def certify(
     num_samples = check.integer("num_samples", num_samples, minimum=1)
     # `jax.random.PRNGKey(0)`'s data, without a compiled call to make it.
     key = np.zeros(2, np.uint32) if key is None else check.prng_key("key", key)
-    dtype = jnp.result_type(float)
-    x_star = equilibrium_or_given(game, x_star, dtype)
-    lower, upper = _region_box(game, x_star, region)
+    if not loop.agents.autonomous:
+        raise ValueError(
+            f"`certify` linearises the closed loop at its equilibrium, but "
+            f"`{type(loop.agents).__name__}` depends on time (a dither or a time-varying "
+            "gain), so its Jacobian at one time decides nothing: simulate it "
+            "(`nejax.simulate`, `nejax.montecarlo`)."
+        )
+    x_star = equilibrium_or_given(game, x_star, jnp.result_type(float))
+    constants = _theory_constants(game, x_star, region, num_samples, key)
+    if loop.paper_law:
+        local = _paper_local_test(loop, x_star)
+        condition = _paper_condition(loop, constants)
+        checks = _agent_checks(loop.agents, game)
+        internal_model = bool(np.asarray(loop.agents.internal_model))
+    else:
+        local = _law_local_test(loop, x_star)
+        condition = dict(condition_margin=float("nan"), condition_holds=None)
+        checks, internal_model = (), False
+    lam2 = None
+    if loop.partial_information:
+        a = np.asarray(loop.graph.adjacency)
+        lam2 = float(np.linalg.eigvalsh(np.diag(a.sum(axis=1)) - a)[1])
+    spectrum = local["spectrum"]
+    abscissa = float(np.max(spectrum.real)) if spectrum.size else -np.inf
+    return Certificate(
+        **constants,
+        lambda2=lam2,
+        **condition,
+        agents=checks,
+        **local,
+        abscissa=abscissa,
+        stable=bool(abscissa < -_MARGINAL_TOL),
+        global_verdict=constants["exact"],
+        x_star=np.asarray(x_star),
+        internal_model=internal_model,
+        partial_information=loop.partial_information,
+        law=type(loop.agents).__name__,
+    )
 
+
+def _theory_constants(game: Game, x_star, region, num_samples: int, key) -> dict:
+    """$\\mu$, $\\theta$, $\\theta_{\\mathbf F}$ from sampled Jacobians of $F$ (exact for
+    an affine $F$, else refined estimates over the region) and the region."""
+    lower, upper = _region_box(game, x_star, region)
     flat_x = np.asarray(game.to_flat(x_star))
     for _ in range(8 if region is None else 1):
         flat_lo = np.asarray(lower, float).reshape(-1)
@@ -555,18 +608,14 @@ def certify(
         # The default box reaches out of the cost's domain: halve it around x*.
         lower = ((flat_x + flat_lo) / 2).reshape(game.profile_shape)
         upper = ((flat_x + flat_hi) / 2).reshape(game.profile_shape)
-    constants = [_constants_np(game, j) if np.all(np.isfinite(j)) else (np.nan,) * 3 for j in J]
-    mus, thetas, theta_exts = (np.asarray(c) for c in zip(*constants))
-    equilibrium = loop.equilibrium(x_star)
-    A_raw, f_raw = (np.asarray(a) for a in _raw_jacobian(_all_pairs(loop), equilibrium))
-    P, T = _change_of_coordinates(loop, equilibrium)
-    A, residual = P @ A_raw @ T, P @ f_raw
     finite = np.all(np.isfinite(J.reshape(J.shape[0], -1)), axis=1)
     if not finite[0]:
         raise ValueError(
             "The pseudo-gradient's Jacobian is not finite at `x_star`; pass the Nash "
             "equilibrium of the game (inside the cost's domain)."
         )
+    constants = [_constants_np(game, j) if np.all(np.isfinite(j)) else (np.nan,) * 3 for j in J]
+    mus, thetas, theta_exts = (np.asarray(c) for c in zip(*constants))
     J0 = J[0]
     spread = np.max(np.abs(J[finite] - J0[None]))
     exact = bool(spread <= _AFFINE_RTOL * max(1.0, np.abs(J0).max()))
@@ -589,20 +638,40 @@ def certify(
         mu = min(mu, r_mu) if np.isfinite(r_mu) else mu
         theta = max(theta, r_th) if np.isfinite(r_th) else theta
         theta_ext = max(theta_ext, r_te) if np.isfinite(r_te) else theta_ext
+    return dict(
+        exact=exact,
+        region=(np.asarray(lower), np.asarray(upper)),
+        num_samples=int(points.shape[0]),
+        num_dropped=int(np.sum(~finite)),
+        mu=mu,
+        theta=theta,
+        theta_extended=theta_ext,
+        condition_theta=max(theta, theta_ext),
+    )
 
-    cond_theta = max(theta, theta_ext)
-    lam2 = None
+
+def _paper_condition(loop: ClosedLoop, constants: dict) -> dict:
+    """The paper's sufficient condition: $\\mu(\\lambda_2 - \\theta) > \\theta^2$ in
+    partial information, $\\mu > 0$ in full information."""
+    mu, theta = constants["mu"], constants["condition_theta"]
     if loop.partial_information:
         a = np.asarray(loop.graph.adjacency)
         lam2 = float(np.linalg.eigvalsh(np.diag(a.sum(axis=1)) - a)[1])
-        margin = mu * (lam2 - cond_theta) - cond_theta**2
-        holds = bool(mu > 0 and lam2 > cond_theta and margin > 0)
+        margin = mu * (lam2 - theta) - theta**2
+        holds = bool(mu > 0 and lam2 > theta and margin > 0)
     else:
-        margin = mu
-        holds = bool(mu > 0)
+        margin, holds = mu, bool(mu > 0)
+    return dict(condition_margin=float(margin), condition_holds=holds)
 
-    checks = _agent_checks(loop.agents, game)
 
+def _paper_local_test(loop: ClosedLoop, x_star) -> dict:
+    """The spectrum of the paper's loop at its equilibrium in the coordinates
+    $(x, v, \\boldsymbol{x}_{-i}, \\rho \\mid w)$ (see `certify`)."""
+    game = loop.game
+    equilibrium = loop.equilibrium(x_star)
+    A_raw, f_raw = (np.asarray(a) for a in _raw_jacobian(_all_pairs(loop), equilibrium))
+    P, T = _change_of_coordinates(loop, equilibrium)
+    A, residual = P @ A_raw @ T, P @ f_raw
     co = _coordinates(loop)
     sizes = co.sizes()
     n_w = sizes["exosystem"]
@@ -615,68 +684,94 @@ def certify(
             "The closed loop's Jacobian at the equilibrium is not finite; check that "
             "`x_star` lies inside the cost's domain."
         )
-    if (
-        loop.agents.internal_model
-        and n_w
-        and np.abs(A[:n_core, n_core:]).max() > 1e-8 * scale
-    ):
+    internal_model = bool(np.asarray(loop.agents.internal_model))
+    if internal_model and n_w and np.abs(A[:n_core, n_core:]).max() > 1e-8 * scale:
         raise RuntimeError(
             "internal error: the exosystem states are not decoupled in the "
             "(x, v, estimates, rho) coordinates."
         )
     if n_rho and np.abs(core[n_core - n_rho :, : n_core - n_rho]).max() > 1e-8 * scale:
         raise RuntimeError("internal error: rho does not obey rho' = (S - K D) rho.")
-    if (
-        np.abs(residual[:n_core]).max()
-        > 1e-6 * max(1.0, float(np.abs(x_star).max())) * scale
-    ):
+    _check_residual(residual[:n_core], x_star, scale)
+    spectrum = np.linalg.eigvals(core) if n_core else np.zeros(0, complex)
+    game_part = core[: n_core - n_rho, : n_core - n_rho]
+    n_own = game.num_actions if loop.partial_information else 0
+    return dict(
+        spectrum=spectrum,
+        game_spectrum=np.linalg.eigvals(game_part) if game_part.size else np.zeros(0, complex),
+        observer_spectrum=(
+            np.linalg.eigvals(core[n_core - n_rho :, n_core - n_rho :])
+            if n_rho
+            else np.zeros(0, complex)
+        ),
+        set_aside={
+            "exosystem states w (autonomous, decoupled)": n_w,
+            "unused own-estimate entries": n_own,
+            "observer states without internal model": 0 if internal_model else n_w,
+        },
+    )
+
+
+def _law_local_test(loop: ClosedLoop, x_star) -> dict:
+    """The spectrum of another law's loop at its equilibrium, by automatic
+    differentiation of the vector field: the exosystem states (autonomous) and the
+    plant's zero padding set aside, and the states that neither move nor are read
+    by any other (a zero row and column of the Jacobian)."""
+    equilibrium = loop.equilibrium(x_star)
+    A, f = (np.asarray(a) for a in _raw_jacobian(loop, equilibrium))
+    if not np.all(np.isfinite(A)):
+        raise ValueError(
+            "The closed loop's Jacobian at the equilibrium is not finite; check that "
+            "`x_star` lies inside the cost's domain."
+        )
+    keep, n_w, n_pad = _live_law_coordinates(loop, equilibrium)
+    core = A[np.ix_(keep, keep)]
+    dead = np.all(core == 0.0, axis=0) & np.all(core == 0.0, axis=1)
+    core = core[np.ix_(~dead, ~dead)]
+    scale = max(1.0, np.abs(core).max(initial=0.0))
+    _check_residual(f[keep], x_star, scale)
+    spectrum = np.linalg.eigvals(core) if core.size else np.zeros(0, complex)
+    return dict(
+        spectrum=spectrum,
+        game_spectrum=spectrum,
+        observer_spectrum=np.zeros(0, complex),
+        set_aside={
+            "exosystem states w (autonomous)": n_w,
+            "padding of the plant": n_pad,
+            "states that neither move nor are read": int(np.sum(dead)),
+        },
+    )
+
+
+def _live_law_coordinates(loop: ClosedLoop, state: LoopState):
+    """`(indices kept, number of exosystem states, number of padding entries)` in the
+    flattened `state` of another law."""
+    game, plant = loop.game, loop.plant
+    sizes = np.asarray(game.action_sizes)
+    orders = np.asarray(plant.orders)
+    m, r = game.max_action_size, plant.max_order
+    act = np.arange(m)[None, :] < sizes[:, None]
+    der = (np.arange(r - 1)[None, :, None] < (orders[:, None, None] - 1)) & act[:, None, :]
+    masks = LoopState(
+        actions=act,
+        derivatives=der,
+        observer=np.zeros(state.observer.shape, bool),
+        estimates=None,
+        exosystem=np.zeros(state.exosystem.shape, bool),
+        law=jax.tree_util.tree_map(lambda a: np.ones(np.shape(a), bool), state.law),
+    )
+    keep = np.nonzero(np.asarray(ravel_pytree(masks)[0], bool))[0]
+    n_w = int(np.size(state.exosystem))
+    n_pad = int(act.size - act.sum() + der.size - der.sum())
+    return keep, n_w, n_pad
+
+
+def _check_residual(residual, x_star, scale) -> None:
+    if np.abs(residual).max(initial=0.0) > 1e-6 * max(1.0, float(np.abs(x_star).max())) * scale:
         raise ValueError(
             "`x_star` is not an equilibrium of the closed loop (the vector field there "
             f"has size {np.abs(residual).max():.3g}); pass the game's Nash equilibrium."
         )
-    spectrum = np.linalg.eigvals(core) if n_core else np.zeros(0, complex)
-    game_part = core[: n_core - n_rho, : n_core - n_rho]
-    game_spectrum = (
-        np.linalg.eigvals(game_part) if game_part.size else np.zeros(0, complex)
-    )
-    obs_spectrum = (
-        np.linalg.eigvals(core[n_core - n_rho :, n_core - n_rho :])
-        if n_rho
-        else np.zeros(0, complex)
-    )
-    abscissa = float(np.max(spectrum.real)) if spectrum.size else -np.inf
-
-    la = loop.agents
-    n_own = game.num_actions if loop.partial_information else 0
-    set_aside = {
-        "exosystem states w (autonomous, decoupled)": n_w,
-        "unused own-estimate entries": n_own,
-        "observer states without internal model": 0 if la.internal_model else n_w,
-    }
-    return Certificate(
-        exact=exact,
-        region=(np.asarray(lower), np.asarray(upper)),
-        num_samples=int(points.shape[0]),
-        num_dropped=int(np.sum(~finite)),
-        mu=mu,
-        theta=theta,
-        theta_extended=theta_ext,
-        lambda2=lam2,
-        condition_theta=cond_theta,
-        condition_margin=float(margin),
-        condition_holds=holds,
-        agents=checks,
-        spectrum=spectrum,
-        game_spectrum=game_spectrum,
-        observer_spectrum=obs_spectrum,
-        set_aside=set_aside,
-        abscissa=abscissa,
-        stable=bool(abscissa < -_MARGINAL_TOL),
-        global_verdict=exact,
-        x_star=np.asarray(x_star),
-        internal_model=la.internal_model,
-        partial_information=loop.partial_information,
-    )
 
 
 def loop_jacobian(

@@ -1,17 +1,26 @@
 """The closed loop of the documentation page "The paper, in our words": one law for
 every order, full or partial information."""
 
-from typing import Optional
+from typing import Any, Optional, Union
 
 import equinox as eqx
 import jax
+from jax.flatten_util import ravel_pytree
 import jax.numpy as jnp
 import numpy as np
 
 from ._agent import Agents
 from ._custom_types import Array, ArrayLike, Float
-from ._game import as_profile, cost_values, Game, own_gradients, pseudo_gradient
+from ._game import (
+    as_profile,
+    cost_values,
+    Game,
+    own_gradients,
+    pseudo_gradient,
+    stacked_cost_values,
+)
 from ._graph import apply_laplacian, Graph, is_connected, with_canonical_edges
+from ._law import AbstractLaw, Context, Measured, Plant, PlantState, Received
 from ._program import program
 from ._validate import to_device
 
@@ -25,6 +34,10 @@ class LoopState(eqx.Module):
     - `estimates`: $\\boldsymbol{\\gamma}^i$ in partial information, shape `(N, n)` (the
       own block is unused: the real prediction replaces it), else `None`.
     - `exosystem`: $w_i$, shape `(N, q)`; the disturbance is $d_i = D_i w_i$.
+    - `law`: the state of a law other than the paper's (`nejax.AbstractLaw`), a
+      pytree; `None` for `nejax.Agents`, whose state is `observer` and `estimates`
+      (which another law leaves empty: `observer` of shape `(N, 0)`, `estimates`
+      `None`).
     """
 
     actions: Float[Array, "agents m"]
@@ -32,6 +45,7 @@ class LoopState(eqx.Module):
     observer: Float[Array, "agents q"]
     estimates: Optional[Float[Array, "agents n"]]
     exosystem: Float[Array, "agents q"]
+    law: Any = None
 
 
 class ClosedLoop(eqx.Module):
@@ -62,33 +76,23 @@ class ClosedLoop(eqx.Module):
     """
 
     game: Game
-    agents: Agents
+    agents: Union[Agents, AbstractLaw]
     graph: Optional[Graph]
 
-    def __init__(self, game: Game, agents: Agents, graph: Optional[Graph] = None):
+    def __init__(
+        self, game: Game, agents: Union[Agents, AbstractLaw], graph: Optional[Graph] = None
+    ):
         if not isinstance(game, Game):
             raise TypeError(f"`game` must be a `nejax.Game`, got {type(game).__name__}.")
-        if not isinstance(agents, Agents):
+        if not isinstance(agents, AbstractLaw):
             raise TypeError(
-                f"`agents` must be a `nejax.Agents`, got {type(agents).__name__}."
+                "`agents` must be a `nejax.Agents` or another `nejax.AbstractLaw`, got "
+                f"{type(agents).__name__}."
             )
-        agents = agents.broadcast(game.num_agents)
-        m = game.max_action_size
-        for i, (dim, n_i) in enumerate(zip(agents.disturbance_dims, game.action_sizes)):
-            if dim not in (0, n_i):
-                raise ValueError(
-                    f"agent {i}'s disturbance has {dim} outputs but its action size is "
-                    f"{n_i}; give it an exosystem with `D` of shape ({n_i}, q)."
-                )
-        pad = m - agents.D.shape[1]
-        if pad:
-            xp = jnp if _is_traced((agents.D, agents.K)) else np
-            padded = (
-                xp.pad(agents.D, ((0, 0), (0, pad), (0, 0))),
-                xp.pad(agents.K, ((0, 0), (0, 0), (0, pad))),
-            )
-            padded = tuple(to_device(a) for a in padded)
-            agents = eqx.tree_at(lambda a: (a.D, a.K), agents, padded)
+        if isinstance(agents, Agents):
+            agents = _paper_agents(agents, game)
+        else:
+            agents = _law_with_plant(agents, game)
         if graph is not None:
             if not isinstance(graph, Graph):
                 raise TypeError(
@@ -122,11 +126,32 @@ class ClosedLoop(eqx.Module):
         """Whether the loop has a communication graph (agents keep estimates)."""
         return self.graph is not None
 
+    @property
+    def law(self) -> AbstractLaw:
+        """The agents' law (`agents` itself)."""
+        return self.agents
+
+    @property
+    def paper_law(self) -> bool:
+        """Whether the law is the paper's (`nejax.Agents`)."""
+        return isinstance(self.agents, Agents)
+
+    @property
+    def plant(self) -> Plant:
+        """The agents' `Plant` (orders and exosystems), padded to the game."""
+        return self.agents.plant
+
+    @property
+    def context(self) -> Context:
+        """What the law is evaluated in (`nejax.Context`)."""
+        return Context(self.game, self.partial_information)
+
     # Static per-agent structure, from the orders (numpy, built at trace time).
 
     def _order_structure(self):
-        orders = np.asarray(self.agents.orders)
-        r = self.agents.max_order
+        plant = self.plant
+        orders = np.asarray(plant.orders)
+        r = plant.max_order
         k = np.arange(r)
         pred_mask = k[None, :] < orders[:, None]
         sigma_mask = (k[None, :] >= 1) & (k[None, :] < orders[:, None])
@@ -146,7 +171,9 @@ class ClosedLoop(eqx.Module):
         return mask
 
     def predictions(self, state: LoopState) -> Float[Array, "agents m"]:
-        """$\\gamma_i = x_i + \\sum_k c_k v_i^k$."""
+        """$\\gamma_i = x_i + \\sum_k c_k v_i^k$ (the actions for another law)."""
+        if not self.paper_law:
+            return state.actions
         pred_mask, _, _, _ = self._order_structure()
         chain = self._chain_states(state)
         c = self._full_coefficients()
@@ -167,69 +194,87 @@ class ClosedLoop(eqx.Module):
             return jnp.broadcast_to(pred_flat, (n_agents, n))
         return jnp.where(self.own_block_mask(), pred_flat[None, :], state.estimates)
 
-    def vector_field(self, t, state: LoopState, args=None) -> LoopState:
-        """The right-hand side of the closed loop, $\\dot y = f(y)$ (autonomous: $w$ is
-        part of the state)."""
-        del t, args
-        game, agents = self.game, self.agents
-        pred_mask, sigma_mask, top_sel, chain_matrix = self._order_structure()
+    def law_state(self, state: LoopState):
+        """The law's own part of `state`: `(observer, estimates)` for the paper's
+        law, `state.law` for another."""
+        if self.paper_law:
+            return (state.observer, state.estimates)
+        return state.law
+
+    def vector_field(self, t, state: LoopState, args=None, *, perturbation=None) -> LoopState:
+        """The right-hand side of the closed loop, $\\dot y = f(y)$ ($w$ is part of
+        the state): the plant driven by the law's input and the disturbance, the
+        law's own state (`nejax.AbstractLaw` for the steps).
+
+        `perturbation`, a dict of noise values added where the library meets the law
+        (`nejax._noise`): `"gradient"` (flat `(n,)`, on the measured gradients),
+        `"communication"` (`(N, b)`, on each sender's broadcast as received),
+        `"actuation"` (flat `(n,)`, on the inputs). The field is affine in them."""
+        del args
+        game, law, ctx = self.game, self.agents, self.context
+        pert = {} if perturbation is None else perturbation
+        plant = PlantState(state.actions, state.derivatives)
+        own = self.law_state(state)
+        message = law.message(ctx, t, own, plant)
+        received = self._receive(message, pert.get("communication"))
+        profile = game.padded_to_flat(state.actions)
+        points = law.evaluation_points(ctx, t, own, plant, received, profile)
+        gradient = cost = None
+        if "gradient" in law.measures:
+            gradient = own_gradients(game, points)
+            if "gradient" in pert:
+                gradient = gradient + game.flat_to_padded(pert["gradient"])
+        if "cost" in law.measures:
+            cost = stacked_cost_values(game, points)
+        own_dot, u = law.rhs(ctx, t, own, plant, Measured(gradient, cost), received)
+        if "actuation" in pert:
+            u = u + game.flat_to_padded(pert["actuation"])
+        _, _, top_sel, chain_matrix = self._order_structure()
         z = self._chain_states(state)
-        c = self._full_coefficients()
-        # sigma_i = v^1 + c_1 v^2 + ... + c_{r-2} v^{r-1}: coefficient of z_k is c_{k-1}.
-        c_shifted = jnp.concatenate([jnp.zeros_like(c[:, :1]), c[:, :-1]], axis=1)
-        pred = jnp.einsum("nk,nkm->nm", jnp.where(pred_mask, c, 0.0), z)
-        sigma = jnp.einsum("nk,nkm->nm", jnp.where(sigma_mask, c_shifted, 0.0), z)
-        top = jnp.einsum("nk,nkm->nm", top_sel, z)
-        divisor = jnp.sum(c * top_sel, axis=1)
-
-        pred_flat = game.padded_to_flat(pred)
-        if self.graph is None:
-            stacked = jnp.broadcast_to(pred_flat, (game.num_agents, game.num_actions))
-            consensus_own = jnp.zeros_like(pred)
-            estimates_dot = None
-        else:
-            own = self.own_block_mask()
-            stacked = jnp.where(own, pred_flat[None, :], state.estimates)
-            e = apply_laplacian(self.graph, stacked)
-            idx, mask = game.padded_index()
-            consensus_own = jnp.where(
-                mask, jnp.take_along_axis(e, jnp.asarray(idx), axis=1), 0.0
-            )
-            estimates_dot = -jnp.where(own, 0.0, e)
-
-        grads = own_gradients(game, stacked)
-        feedback = grads + sigma / divisor[:, None] + consensus_own
-        # `internal_model` is data (one program for both): without it the observer
-        # is frozen and its estimate is not fed back.
-        internal_model = jnp.asarray(agents.internal_model)
-        zeta = jnp.einsum("nqm,nm->nq", agents.K, top) + state.observer
-        estimate = jnp.einsum("nmq,nq->nm", agents.D, zeta)
-        u = -feedback - jnp.where(internal_model, estimate, 0.0)
-        observer_dot = jnp.where(
-            internal_model,
-            jnp.einsum("nqp,np->nq", agents.S, zeta)
-            + jnp.einsum("nqm,nm->nq", agents.K, feedback),
-            0.0,
-        )
-        d = jnp.einsum("nmq,nq->nm", agents.D, state.exosystem)
-        exosystem_dot = jnp.einsum("nqp,np->nq", agents.S, state.exosystem)
+        D, S = self.plant.D, self.plant.S
+        d = jnp.einsum("nmq,nq->nm", D, state.exosystem)
+        exosystem_dot = jnp.einsum("nqp,np->nq", S, state.exosystem)
         z_dot = jnp.einsum("nkj,njm->nkm", chain_matrix, z) + top_sel[:, :, None] * (
             u + d
         )[:, None, :]
+        if self.paper_law:
+            observer_dot, estimates_dot = own_dot
+            law_dot = None
+        else:
+            observer_dot, estimates_dot, law_dot = jnp.zeros_like(state.observer), None, own_dot
         return LoopState(
             actions=z_dot[:, 0],
             derivatives=z_dot[:, 1:],
             observer=observer_dot,
             estimates=estimates_dot,
             exosystem=exosystem_dot,
+            law=law_dot,
         )
+
+    def _receive(self, message, noise) -> Received:
+        """What every agent receives of the broadcasts `message` (with `noise` on the
+        copies that reach the neighbours)."""
+        if message is None:
+            return Received(None, None)
+        if self.graph is None:
+            return Received(message, None)
+        e = apply_laplacian(self.graph, message)
+        if noise is not None:
+            # Agent j's broadcast carries noise_j: e_i gains -sum_j a_ij noise_j.
+            shape = message.shape
+            e = e - (self.graph.adjacency @ noise.reshape(shape[0], -1)).reshape(shape)
+        return Received(None, e)
 
     def disturbance(self, state: LoopState) -> Float[Array, "agents m"]:
         """$d_i = D_i w_i$."""
-        return jnp.einsum("nmq,nq->nm", self.agents.D, state.exosystem)
+        return jnp.einsum("nmq,nq->nm", self.plant.D, state.exosystem)
 
     def disturbance_estimate(self, state: LoopState) -> Float[Array, "agents m"]:
-        """$\\hat d_i = D_i (K_i v_i^{r-1} + \\xi_i)$ (zero without internal model)."""
+        """$\\hat d_i = D_i (K_i v_i^{r-1} + \\xi_i)$ (zero without internal model);
+        another law's `AbstractLaw.disturbance_estimate`."""
+        if not self.paper_law:
+            plant = PlantState(state.actions, state.derivatives)
+            return self.agents.disturbance_estimate(self.context, state.law, plant)
         _, _, top_sel, _ = self._order_structure()
         top = jnp.einsum("nk,nkm->nm", top_sel, self._chain_states(state))
         zeta = jnp.einsum("nqm,nm->nq", self.agents.K, top) + state.observer
@@ -247,7 +292,11 @@ class ClosedLoop(eqx.Module):
 
     def consensus_error(self, state: LoopState) -> Float[Array, ""]:
         """$\\|\\boldsymbol{\\gamma} - 1_N \\otimes \\gamma\\|$: how far the agents'
-        estimates are from the real predictions (zero in full information)."""
+        estimates are from the real predictions (zero in full information); another
+        law's `AbstractLaw.disagreement`."""
+        if not self.paper_law:
+            plant = PlantState(state.actions, state.derivatives)
+            return self.agents.disagreement(self.context, state.law, plant)
         if state.estimates is None:
             return jnp.zeros((), state.actions.dtype)
         pred_flat = self.game.padded_to_flat(self.predictions(state))
@@ -262,6 +311,7 @@ class ClosedLoop(eqx.Module):
         xi0: Optional[ArrayLike] = None,
         estimates0: Optional[ArrayLike] = None,
         w0: Optional[ArrayLike] = None,
+        law0: Any = None,
     ) -> LoopState:
         """A `LoopState` from initial conditions in the game's profile shape.
 
@@ -286,12 +336,28 @@ class ClosedLoop(eqx.Module):
           is padded for you: `w0=[[0.5, 0.], [2.5, 0., 0.25]]` for $q = (2, 3)$.
           The disturbance is $d_i(t) = D_i e^{S_i t} w_i(0)$; a constant disturbance
           (`nejax.disturbance.constant`) has $w_i = d_i$.
+        - `law0`: another law's own initial conditions, passed to its
+          `AbstractLaw.init` (`xi0` and `estimates0` are the paper's law's).
         """
         game, agents = self.game, self.agents
+        plant = self.plant
         dtype = jnp.result_type(float)
         n_agents, m, n = game.num_agents, game.max_action_size, game.num_actions
-        r, q = agents.max_order, agents.exosystem_size
+        r, q = plant.max_order, plant.exosystem_size
         shape = game.profile_shape
+        if not self.paper_law:
+            for name, value in (("xi0", xi0), ("estimates0", estimates0)):
+                if value is not None:
+                    raise ValueError(
+                        f"`{name}` is an initial condition of the paper's law "
+                        f"(`nejax.Agents`); `{type(agents).__name__}` takes its own as "
+                        "`law0` (see its `init`)."
+                    )
+        elif law0 is not None:
+            raise ValueError(
+                "`law0` is for a law other than the paper's; `nejax.Agents` starts from "
+                "`xi0` and `estimates0`."
+            )
         if estimates0 is not None and self.graph is None:
             raise ValueError(
                 "`estimates0` is for partial information; pass a `graph` or drop it."
@@ -305,7 +371,7 @@ class ClosedLoop(eqx.Module):
                 )
             xi0 = None
         if w0 is not None and isinstance(w0, (list, tuple)):
-            w0 = _per_agent_exosystem_states(w0, agents.exosystem_sizes, q)
+            w0 = _per_agent_exosystem_states(w0, plant.exosystem_sizes, q)
         if x0 is not None and not _is_traced(x0):
             x0 = as_profile(game, "x0", x0)
         # Every input is read and checked before any array is built.
@@ -328,8 +394,24 @@ class ClosedLoop(eqx.Module):
         actions = game.flat_to_padded(game.to_flat(value("x0")))
         v = game.flat_to_padded(game.to_flat(value("v0")))
         v = xp.moveaxis(v, 0, 1).reshape(n_agents, r - 1, m)
-        orders = np.asarray(agents.orders)
+        orders = np.asarray(plant.orders)
         v = xp.where((np.arange(1, r)[None, :] < orders[:, None])[:, :, None], v, 0.0)
+        if not self.paper_law:
+            law = _call_law(agents, "init", agents.init, self.context, PlantState(actions, v), law0)
+            state = LoopState(
+                actions=actions,
+                derivatives=v,
+                observer=xp.zeros((n_agents, 0), dtype),
+                estimates=None,
+                exosystem=value("w0"),
+                law=law,
+            )
+            traced = traced or _is_traced(law)
+            if traced:
+                return state
+            state = jax.tree_util.tree_map(to_device, state)
+            check_law(self, state)
+            return state
         estimates = None
         if self.graph is not None:
             estimates = game.to_flat(value("estimates0")).reshape(n_agents, n)
@@ -362,6 +444,8 @@ class ClosedLoop(eqx.Module):
 
     def _equilibrium(self, x_star) -> LoopState:
         game = self.game
+        if not self.paper_law:
+            return _law_state_at_rest(self, x_star)
         flat = game.to_flat(jnp.asarray(x_star))
         est = None
         if self.graph is not None:
@@ -378,6 +462,171 @@ class ClosedLoop(eqx.Module):
 @program("nejax.equilibrium")
 def _equilibrium(loop: ClosedLoop, x_star) -> LoopState:
     return loop._equilibrium(x_star)
+
+
+def _call_law(law, method: str, fn, *args):
+    """`fn(*args)`, a law's method, with its errors named."""
+    try:
+        return fn(*args)
+    except (ValueError, TypeError) as error:
+        if type(law).__name__ in str(error):
+            raise
+        raise type(error)(f"`{type(law).__name__}.{method}`: {error}") from error
+
+
+def check_law(loop: ClosedLoop, state: LoopState) -> None:
+    """A law's methods checked on abstract inputs (`jax.eval_shape`: nothing compiles):
+    its state has one entry per agent, it broadcasts one message per agent, it
+    evaluates at `(N, n)` profiles, and `rhs` returns a derivative of its state's
+    structure and an input of shape `(N, m)`. A `ValueError` names the method."""
+    law, ctx, game = loop.agents, loop.context, loop.game
+    name = type(law).__name__
+    N, n, m = game.num_agents, game.num_actions, game.max_action_size
+    for leaf in jax.tree_util.tree_leaves(state.law):
+        if jnp.ndim(leaf) < 1 or jnp.shape(leaf)[0] != N:
+            raise ValueError(
+                f"`{name}.init` must return a state whose every leaf has a leading axis "
+                f"of one entry per agent ({N}), got a leaf of shape {jnp.shape(leaf)}."
+            )
+    plant = PlantState(state.actions, state.derivatives)
+
+    def pieces(state):
+        plant = PlantState(state.actions, state.derivatives)
+        message = law.message(ctx, 0.0, state.law, plant)
+        received = loop._receive(message, None)
+        profile = game.padded_to_flat(state.actions)
+        points = law.evaluation_points(ctx, 0.0, state.law, plant, received, profile)
+        measured = Measured(
+            jnp.zeros((N, m), state.actions.dtype) if "gradient" in law.measures else None,
+            jnp.zeros((N,), state.actions.dtype) if "cost" in law.measures else None,
+        )
+        return message, points, law.rhs(ctx, 0.0, state.law, plant, measured, received)
+
+    try:
+        message, points, out = jax.eval_shape(pieces, state)
+    except Exception as error:  # noqa: BLE001 - the user's code failed: name it
+        raise ValueError(
+            f"`{name}`: its methods failed on abstract inputs of the loop's shapes "
+            f"(N = {N} agents, profile size n = {n}, padded action size m = {m}): "
+            f"{type(error).__name__}: {error}"
+        ) from error
+    del plant
+    if message is not None and (message.ndim < 1 or message.shape[0] != N):
+        raise ValueError(
+            f"`{name}.message` must return one message per agent, shape ({N}, ...), "
+            f"got {message.shape}."
+        )
+    if points.shape != (N, n):
+        raise ValueError(
+            f"`{name}.evaluation_points` must return shape (N, n) = ({N}, {n}): row i "
+            f"the flat profile where agent i measures; got {points.shape}."
+        )
+    if not (isinstance(out, tuple) and len(out) == 2):
+        raise ValueError(f"`{name}.rhs` must return `(state derivative, u)`, got {out!r:.80}.")
+    derivative, u = out
+    if u.shape != (N, m):
+        raise ValueError(
+            f"`{name}.rhs` must return the input u of shape (N, m) = ({N}, {m}), got "
+            f"{u.shape}."
+        )
+    want = jax.tree_util.tree_structure(state.law)
+    got = jax.tree_util.tree_structure(derivative)
+    shapes_ok = want == got and all(
+        jnp.shape(a) == b.shape
+        for a, b in zip(jax.tree_util.tree_leaves(state.law), jax.tree_util.tree_leaves(derivative))
+    )
+    if not shapes_ok:
+        raise ValueError(
+            f"`{name}.rhs` must return a state derivative of the structure and shapes "
+            f"of its state ({want}, {[jnp.shape(a) for a in jax.tree_util.tree_leaves(state.law)]}), "
+            f"got {got}, {[b.shape for b in jax.tree_util.tree_leaves(derivative)]}."
+        )
+
+
+@program("nejax.law_field_finite")
+def _field_finite(loop: ClosedLoop, state: LoopState):
+    f = loop.vector_field(0.0, state)
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(f)]))
+
+
+def require_finite_field(loop: ClosedLoop, state: LoopState) -> None:
+    """A law other than the paper's must have a finite right-hand side at the start
+    (one small compiled evaluation, before the solve compiles); a `ValueError`
+    naming it otherwise."""
+    if loop.paper_law or _is_traced((loop, state)):
+        return
+    if not bool(_field_finite(loop, state)):
+        raise ValueError(
+            f"`{type(loop.agents).__name__}`: the closed loop's right-hand side is NaN "
+            "or inf at the initial state; check the law's `rhs` and its initial state "
+            "(`init`, `law0`), and start inside the cost's domain."
+        )
+
+
+def _law_state_at_rest(loop: ClosedLoop, x_star) -> LoopState:
+    """Another law's equilibrium: the plant at $x^*$ at rest, $w = 0$, and the law's
+    state from `AbstractLaw.equilibrium`, or else the root of its derivative (Newton,
+    from its initial state)."""
+    import optimistix as optx
+
+    state = loop.initial_state(x_star)
+    law, ctx = loop.agents, loop.context
+    given = law.equilibrium(ctx, state.actions)
+    if given is not None:
+        return eqx.tree_at(lambda s: s.law, state, given)
+    flat, unravel = ravel_pytree(state.law)
+
+    def residual(z, _):
+        s = eqx.tree_at(lambda s: s.law, state, unravel(z))
+        return ravel_pytree(loop.vector_field(0.0, s).law)[0]
+
+    sol = optx.root_find(residual, optx.Newton(rtol=1e-12, atol=1e-12), flat, throw=False)
+    return eqx.tree_at(lambda s: s.law, state, unravel(sol.value))
+
+
+def _paper_agents(agents: Agents, game: Game) -> Agents:
+    """`nejax.Agents` broadcast to the game's agents, `D` and `K` zero-padded to the
+    largest action size."""
+    agents = agents.broadcast(game.num_agents)
+    _check_disturbance_dims(agents.disturbance_dims, game)
+    pad = game.max_action_size - agents.D.shape[1]
+    if pad:
+        xp = jnp if _is_traced((agents.D, agents.K)) else np
+        padded = (
+            xp.pad(agents.D, ((0, 0), (0, pad), (0, 0))),
+            xp.pad(agents.K, ((0, 0), (0, 0), (0, pad))),
+        )
+        padded = tuple(to_device(a) for a in padded)
+        agents = eqx.tree_at(lambda a: (a.D, a.K), agents, padded)
+    return agents
+
+
+def _law_with_plant(law: AbstractLaw, game: Game) -> AbstractLaw:
+    """Another law with its `plant` broadcast to the game's agents and `D`
+    zero-padded to the largest action size."""
+    plant = law.plant
+    if not isinstance(plant, Plant):
+        raise TypeError(
+            f"`{type(law).__name__}.plant` must be a `nejax.Plant`, got "
+            f"{type(plant).__name__}."
+        )
+    plant = plant.broadcast(game.num_agents)
+    _check_disturbance_dims(plant.disturbance_dims, game)
+    pad = game.max_action_size - plant.D.shape[1]
+    if pad:
+        xp = jnp if _is_traced(plant.D) else np
+        D = to_device(xp.pad(plant.D, ((0, 0), (0, pad), (0, 0))))
+        plant = eqx.tree_at(lambda p: p.D, plant, D)
+    return eqx.tree_at(lambda lw: lw.plant, law, plant)
+
+
+def _check_disturbance_dims(dims, game: Game) -> None:
+    for i, (dim, n_i) in enumerate(zip(dims, game.action_sizes)):
+        if dim not in (0, n_i):
+            raise ValueError(
+                f"agent {i}'s disturbance has {dim} outputs but its action size is "
+                f"{n_i}; give it an exosystem with `D` of shape ({n_i}, q)."
+            )
 
 
 # The stop conditions `simulate` and `montecarlo` share (diffrax events).

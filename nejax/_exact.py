@@ -49,6 +49,7 @@ from ._custom_types import Array, ArrayLike, Float, Int, RealScalarLike
 from ._error_coordinates import coordinates, traced_change_of_coordinates
 from ._game import Game, own_gradients
 from ._graph import Graph
+from ._law import AbstractLaw
 from ._linear import affine_parts, expm, flat_vector_field
 from ._lyapunov import solve_lyapunov
 from ._program import program
@@ -230,6 +231,19 @@ def is_quadratic(game: Game, *, seed: int = 1234) -> bool:
     )
 
 
+def require_paper_law(agents, what: str) -> None:
+    """Raise a `ValueError` that says what to use instead unless `agents` is the
+    paper's law: the exact tools work in its error coordinates."""
+    if not isinstance(agents, Agents):
+        raise ValueError(
+            f"{what} works in the error coordinates of the paper's law "
+            f"(`nejax.Agents`: its observer error decouples from the disturbance), not "
+            f"for `{type(agents).__name__}`; simulate it instead (`nejax.simulate`, "
+            "`nejax.montecarlo`, `nejax.tune(method='simulated')`, "
+            "`nejax.worst_case(..., method='ascent', t1=...)`)."
+        )
+
+
 def require_quadratic(game: Game, what: str = "the exact loss") -> None:
     """Raise a `ValueError` that says what to use instead unless `game` is quadratic
     (skipped when the game's parameters are traced)."""
@@ -325,10 +339,11 @@ def exact_loss(
     `jit`-, `vmap`- and `grad`-able; the quadratic check runs on the host when the
     game's parameters are concrete.
     """
-    if not isinstance(agents, Agents):
+    if not isinstance(agents, AbstractLaw):
         raise TypeError(
             f"`agents` must be a `nejax.Agents`, got {type(agents).__name__}."
         )
+    require_paper_law(agents, "`exact_loss`")
     loss = _loss_name(loss)
     horizon = _horizon(t1)
     # The structure (game, agents, graph: sizes, connectivity) on the host, before the

@@ -15,6 +15,7 @@ from . import _validate as check
 from ._agent import Agents
 from ._custom_types import Array, Float
 from ._disturbance import Exosystem, observer_gain
+from ._law import NotTunable
 
 
 class GainParameters(eqx.Module):
@@ -179,10 +180,31 @@ def agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
     Agents with the same exosystem size (or order) are placed together under one
     `vmap`.
     """
+    if not isinstance(agents, Agents):  # another law: its own parameterisation
+        return agents.with_parameters(params)
     leaves = [x for x in (params.observer, params.prediction) if x is not None]
     if not leaves:
         raise ValueError("`params` holds no gains (both fields are None).")
     return _agents_from_gains(params, agents.broadcast(leaves[0].shape[0]))
+
+
+def law_parameters(law, num_agents: int, *, observer: bool, prediction: bool, margin: float):
+    """What `tune` tunes of a law: the paper's `GainParameters` (`gain_parameters`),
+    another law's `AbstractLaw.parameters()`."""
+    if isinstance(law, Agents):
+        return gain_parameters(
+            law, num_agents, observer=observer, prediction=prediction, margin=margin
+        )
+    try:
+        return law.parameters()
+    except NotTunable as error:
+        raise ValueError(str(error)) from None
+
+
+def broadcast_law(law, num_agents: int):
+    """The paper's `Agents` broadcast to `num_agents` (one entry each); another law
+    as it is (its plant is broadcast by `ClosedLoop`)."""
+    return law.broadcast(num_agents) if isinstance(law, Agents) else law
 
 
 def _agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
@@ -235,6 +257,8 @@ def _check_gain_shape(name: str, value, want: tuple) -> None:
 
 def traced_agents_from_gains(params: GainParameters, agents: Agents) -> Agents:
     """`agents_from_gains` without a compiled call (inside a traced function)."""
+    if not isinstance(agents, Agents):
+        return agents.with_parameters(params)
     n_a = agents.num_agents
     dtype = agents.K.dtype
     K, coefficients = agents.K, agents.coefficients

@@ -717,6 +717,15 @@ def equilibrium_or_given(game: Game, x_star: Optional[ArrayLike], dtype) -> Arra
     return check.to_device(as_profile(game, "x_star", x_star, finite=True), dtype)
 
 
+def stacked_cost_values(game: Game, stacked: Stacked) -> Array:
+    """Row `i`: agent `i`'s cost $J_i$ at the flat profile `stacked[i]` (what a
+    payoff-based law measures), shape `(N,)`."""
+    if game.vectorised:
+        profiles = stacked.reshape((game.num_agents,) + game.profile_shape)
+        return jax.vmap(game.cost)(jnp.arange(game.num_agents), profiles)
+    return jnp.stack([game.cost(i, stacked[i]) for i in range(game.num_agents)])
+
+
 def cost_values(game: Game, x: Profile) -> Array:
     """Every agent's cost $J_i(x)$, shape `(N,)`."""
     x = jnp.asarray(x)

@@ -46,7 +46,7 @@ from ._agent import Agents, structural_internal_model
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, Float
 from ._error_coordinates import coordinates, traced_change_of_coordinates
-from ._exact import is_quadratic
+from ._exact import is_quadratic, require_paper_law
 from ._game import equilibrium_or_given, Game
 from ._graph import Graph
 from ._linear import expm, flat_vector_field
@@ -167,6 +167,7 @@ def stationary_covariance(
     converge has none: a `ValueError` (`stable=False` and NaN under `jit`/`vmap`).
     """
     loop = ClosedLoop(game, agents, graph)
+    require_paper_law(agents, "`stationary_covariance`")
     if noise is None:
         raise TypeError(
             "`noise` is required: the covariance of the closed loop under which noise; "
@@ -290,6 +291,7 @@ def frequency_response(
     state: a `ValueError` (`stable=False` and a NaN `H` under `jit`/`vmap`).
     """
     loop = ClosedLoop(game, agents, graph)
+    require_paper_law(agents, "`frequency_response`")
     if check.is_traced(omegas):
         w = jnp.asarray(omegas, jnp.result_type(float)).reshape(-1)
     else:

@@ -37,7 +37,7 @@ from ._linear import expm
 from ._validate import finite_array, to_device
 
 
-class Plant(eqx.Module):
+class PlantDisturbance(eqx.Module):
     """The disturbance acting on the plant, resolved against a closed loop.
 
     - `S`: shape `(N, q, q)`; `D`: shape `(N, m, q)`, zero-padded (`m` the largest
@@ -75,22 +75,22 @@ class Plant(eqx.Module):
         return jnp.einsum("nmq,nq->nm", self.D, self.state(t, w0))
 
 
-def model_plant(loop: ClosedLoop) -> Plant:
+def model_plant(loop: ClosedLoop) -> PlantDisturbance:
     """The agents' own exosystems as the plant (no mismatch)."""
-    return Plant(
-        S=loop.agents.S,
-        D=loop.agents.D,
+    return PlantDisturbance(
+        S=loop.plant.S,
+        D=loop.plant.D,
         function=None,
-        sizes=tuple(loop.agents.exosystem_sizes),
+        sizes=tuple(loop.plant.exosystem_sizes),
     )
 
 
 def resolve_plant(
     value: Union[None, Exosystem, Sequence[Optional[Exosystem]], Callable],
     loop: ClosedLoop,
-) -> Optional[Plant]:
+) -> Optional[PlantDisturbance]:
     """`plant_disturbance` checked against the loop (host side, nothing compiled) and
-    resolved to a `Plant`, or `None` when not given."""
+    resolved to a `PlantDisturbance`, or `None` when not given."""
     if value is None:
         return None
     game = loop.game
@@ -121,7 +121,7 @@ def resolve_plant(
                 S[i, :qi, :qi] = np.asarray(exo.S)
                 D[i, :ni, :qi] = np.asarray(exo.D)
         dtype = jnp.result_type(float)
-        return Plant(
+        return PlantDisturbance(
             S=to_device(S, dtype),
             D=to_device(D, dtype),
             function=None,
@@ -131,7 +131,7 @@ def resolve_plant(
         _check_function(value, game)
         dtype = jnp.result_type(float)
         empty = (to_device(np.zeros((n_agents, 0, 0)), dtype), to_device(np.zeros((n_agents, m, 0)), dtype))
-        return Plant(S=empty[0], D=empty[1], function=value, sizes=(0,) * n_agents)
+        return PlantDisturbance(S=empty[0], D=empty[1], function=value, sizes=(0,) * n_agents)
     raise TypeError(
         "`plant_disturbance` must be None, a `nejax.disturbance.Exosystem`, a list of "
         f"one per agent (None for none), or a callable d(t); got {type(value).__name__}."
@@ -170,7 +170,7 @@ def _check_function(function: Callable, game) -> None:
         )
 
 
-def plant_initial_state(plant: Plant, w0, loop: ClosedLoop) -> np.ndarray:
+def plant_initial_state(plant: PlantDisturbance, w0, loop: ClosedLoop) -> np.ndarray:
     """The plant exosystem's initial state, shape `(N, q_p)`: `w0` checked (host
     side), zero when not given; rows of smaller exosystems are zero-padded, and a list
     of `N` arrays of sizes $q_i$ is padded for you."""

@@ -15,7 +15,7 @@ import numpy as np
 from . import _perturbed as perturbed, _validate as check
 from ._agent import Agents
 from ._checkpoint import Checkpoint, Fingerprint, prepare_folder, versions
-from ._closed_loop import ClosedLoop
+from ._closed_loop import ClosedLoop, require_finite_field
 from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._game import cost_values, equilibrium_or_given, Game, nash_equilibrium
 from ._graph import check_graphs, Graph, with_canonical_edges
@@ -61,6 +61,7 @@ def montecarlo(
     v0: Optional[ArrayLike] = None,
     xi0: Optional[ArrayLike] = None,
     estimates0: Optional[ArrayLike] = None,
+    law0: Any = None,
     x_star: Optional[ArrayLike] = None,
     params: Any = None,
     devices: Optional[int] = None,
@@ -149,7 +150,8 @@ def montecarlo(
     - `x0`, `v0`, `xi0`, `estimates0`: initial conditions shared by all trajectories
       (see `ClosedLoop.initial_state`); `xi0="zero_estimate"` starts every observer
       at a zero disturbance estimate, $\\xi_i(0) = -K_i v_i^{r-1}(0)$, as in
-      `simulate`.
+      `simulate`. `law0`: a law other than the paper's starts from it (see
+      `simulate`).
     - `x_star`: the Nash equilibrium (default `game.nash_equilibrium()`); with
       `params`, one per parameter set, shape `(P, *profile)`.
     - `params`: a batch of game parameters, a pytree like `game.params` whose
@@ -219,8 +221,8 @@ def montecarlo(
         game, agents, rep_graph, noise, key_data, plant_disturbance, adaptive, dt0,
         burn_in, t1, method,
     )
-    w_shape = (game.num_agents, loop.agents.exosystem_size)
-    w_live = live_entries(loop.agents.exosystem_sizes, w_shape[1])
+    w_shape = (game.num_agents, loop.plant.exosystem_size)
+    w_live = live_entries(loop.plant.exosystem_sizes, w_shape[1])
     if pert is not None and pert.mismatch:
         w_shape = (game.num_agents, pert.plant.state_size)
         w_live = live_entries(pert.plant.sizes, w_shape[1])
@@ -241,7 +243,7 @@ def montecarlo(
         with watch:
             problem, rep_loop, chunk_size = _problem(
                 game, agents, graphs, mode, rep_graph, graph_key, params, x_star, x0,
-                v0, xi0, estimates0, n=n, chunk_size=chunk_size, num_devices=num_dev,
+                v0, xi0, estimates0, law0, n=n, chunk_size=chunk_size, num_devices=num_dev,
                 t1=t1, num_saves=num_saves, tol=tol, method=method, solver=solver,
                 rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
                 divergence_bound=divergence_bound, max_linear_size=max_linear_size,
@@ -279,13 +281,16 @@ def montecarlo(
 
 def _problem(
     game, agents, graphs, mode, rep_graph, graph_key, params, x_star, x0, v0, xi0,
-    estimates0, *, n, chunk_size, num_devices, t1, num_saves, tol, method, solver,
+    estimates0, law0, *, n, chunk_size, num_devices, t1, num_saves, tol, method, solver,
     rtol, atol, max_steps, divergence_bound, max_linear_size, perturbation=None, dt=None,
 ) -> tuple[Problem, ClosedLoop, int]:
     """The `Problem` of a run (Nash equilibria found, strategy chosen) and its chunk
     size."""
     rep_loop = ClosedLoop(game, agents, rep_graph)
-    template = rep_loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0)
+    template = rep_loop.initial_state(
+        x0, v0=v0, xi0=xi0, estimates0=estimates0, law0=law0
+    )
+    require_finite_field(rep_loop, template)
     dtype = template.actions.dtype
     param_batch, x_stars = _parameter_sweep(game, params, x_star, dtype)
     x_star = game.to_profile(x_stars[0])

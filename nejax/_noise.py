@@ -142,11 +142,28 @@ def _intensity(name: str, value) -> Optional[Array]:
 
 
 def channel_size(loop: ClosedLoop, channel: str) -> int:
-    """How many entries a channel's noise has: `n`, or `N n` for the communication."""
+    """How many entries a channel's noise has: `n`, or `N b` for the communication
+    (`b` the size of each agent's broadcast: `n` for the paper's law)."""
     game = loop.game
     if channel == "communication":
-        return game.num_agents * game.num_actions
+        return game.num_agents * message_size(loop)
     return game.num_actions
+
+
+def message_size(loop: ClosedLoop) -> int:
+    """The size of each agent's broadcast (0 when the law broadcasts nothing)."""
+    if loop.paper_law:
+        return loop.game.num_actions
+    template = loop.initial_state()
+    from ._law import PlantState
+
+    out = jax.eval_shape(
+        lambda s: loop.agents.message(
+            loop.context, 0.0, s.law, PlantState(s.actions, s.derivatives)
+        ),
+        template,
+    )
+    return 0 if out is None else int(np.prod(out.shape[1:]))
 
 
 def _owners(loop: ClosedLoop, channel: str) -> np.ndarray:
@@ -154,7 +171,7 @@ def _owners(loop: ClosedLoop, channel: str) -> np.ndarray:
     game = loop.game
     sizes = np.asarray(game.action_sizes)
     if channel == "communication":
-        return np.repeat(np.arange(game.num_agents), game.num_actions)
+        return np.repeat(np.arange(game.num_agents), message_size(loop))
     return np.repeat(np.arange(game.num_agents), sizes)
 
 
@@ -179,6 +196,11 @@ def check_noise(noise, loop: ClosedLoop) -> None:
                 f"{where}: communication noise acts on the estimates exchanged over "
                 "the graph, and full information (`graph=None`) exchanges none; drop "
                 "it or pass a `graph`."
+            )
+        if channel == "communication" and message_size(loop) == 0:
+            raise ValueError(
+                f"{where}: `{type(loop.agents).__name__}` broadcasts nothing, so there "
+                "is no communication to make noisy; drop it."
             )
         if len(shape) == 1 and shape[0] != game.num_agents:
             raise ValueError(
@@ -232,32 +254,23 @@ def top_injection(loop: ClosedLoop, padded: Array, template: LoopState) -> LoopS
     return eqx.tree_at(lambda s: (s.actions, s.derivatives), zero, (z[:, 0], z[:, 1:]))
 
 
-def _feedback_injection(loop: ClosedLoop, feedback: Array, template: LoopState) -> LoopState:
-    """The derivative of the state when `feedback` (shape `(N, m)`) is added to every
-    agent's feedback (its measured gradient plus consensus term): $u_i$ loses it and
-    the observer integrates $K_i$ times it."""
-    out = top_injection(loop, -feedback, template)
-    if loop.agents.internal_model:
-        observer = jnp.einsum("nqm,nm->nq", loop.agents.K, feedback)
-        out = eqx.tree_at(lambda s: s.observer, out, observer)
-    return out
-
-
 def channel_response(loop: ClosedLoop, channel: str, eta: Array, template: LoopState) -> LoopState:
     """The derivative of the state caused by the channel's noise value `eta` (a
-    vector of `channel_size` entries): linear in `eta`."""
-    game = loop.game
-    if channel == "gradient":
-        return _feedback_injection(loop, game.flat_to_padded(eta), template)
-    if channel == "actuation":
-        return top_injection(loop, game.flat_to_padded(eta), template)
-    # Agent j's broadcast carries eta_j: e_i gains -sum_j a_ij eta_j.
-    de = -loop.graph.adjacency @ eta.reshape(game.num_agents, game.num_actions)
-    idx, mask = game.padded_index()
-    own_feedback = jnp.where(mask, jnp.take_along_axis(de, jnp.asarray(idx), axis=1), 0.0)
-    out = _feedback_injection(loop, own_feedback, template)
-    estimates = -jnp.where(loop.own_block_mask(), 0.0, de)
-    return eqx.tree_at(lambda s: s.estimates, out, estimates)
+    vector of `channel_size` entries): the closed loop's vector field is affine in
+    the noise where it enters (`ClosedLoop.vector_field`'s `perturbation`), so this is
+    its derivative in that direction, by `jax.jvp`, for any law."""
+    zero = jnp.zeros_like(eta)
+
+    def field(e):
+        return loop.vector_field(0.0, template, perturbation={channel: _shaped(loop, channel, e)})
+
+    return jax.jvp(field, (zero,), (eta,))[1]
+
+
+def _shaped(loop: ClosedLoop, channel: str, eta: Array) -> Array:
+    if channel != "communication":
+        return eta
+    return eta.reshape((loop.game.num_agents, -1))
 
 
 def diffusion_matrix(loop: ClosedLoop, noise: Noise, template: LoopState) -> Array:

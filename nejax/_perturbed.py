@@ -69,7 +69,7 @@ from ._closed_loop import (
     stop_conditions,
 )
 from ._custom_types import Array
-from ._mismatch import model_plant, Plant, plant_initial_state, resolve_plant
+from ._mismatch import model_plant, plant_initial_state, PlantDisturbance, resolve_plant
 from ._noise import check_noise, diffusion_matrix, Noise, noise_size, top_injection
 from ._program import program
 from ._solution import outcome_code, solution_to_plain
@@ -84,7 +84,7 @@ class Perturbation(eqx.Module):
     the step control (built by `perturbation`, host-side checked).
 
     - `noise`: the `Noise`, or `None`.
-    - `plant`: the plant's disturbance (`nejax._mismatch.Plant`; the agents' own model
+    - `plant`: the plant's disturbance (`nejax._mismatch.PlantDisturbance`; the agents' own model
       when `plant_disturbance` is not given).
     - `mismatch`: whether a `plant_disturbance` was given.
     - `key`: the Brownian key (`simulate`), or the key trajectory `i`'s is folded
@@ -95,7 +95,7 @@ class Perturbation(eqx.Module):
     """
 
     noise: Optional[Noise]
-    plant: Plant
+    plant: PlantDisturbance
     key: Optional[Array]
     dt0: Optional[Array]
     burn_in: Optional[Array]
@@ -191,7 +191,7 @@ def spectral_radius_bound(M: Array, squarings: int = 6) -> Array:
     return jnp.where(norm > 0, jnp.exp(log_c / 2.0**squarings), 0.0)
 
 
-def fixed_step(drift, y0, plant: Plant, t0, t1, intervals: Optional[int], dt0):
+def fixed_step(drift, y0, plant: PlantDisturbance, t0, t1, intervals: Optional[int], dt0):
     """The fixed step: `dt0` (rounded down to divide the save interval) or the
     default rule of this module's docstring, and the number of steps it takes."""
     span = t1 - t0

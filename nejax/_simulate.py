@@ -10,17 +10,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _perturbed as perturbed, _validate as check
-from ._agent import Agents
 from ._closed_loop import (
     ClosedLoop,
     initial_actions_ok,
     LoopState,
+    require_finite_field,
     state_scale,
     stop_conditions,
 )
 from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._game import equilibrium_or_given, Game, nash_equilibrium
 from ._graph import Graph
+from ._law import AbstractLaw
 from ._noise import Noise
 from ._program import program
 from ._progress import announce_compilation, compile_in_background, Stopwatch
@@ -30,7 +31,7 @@ from ._validate import is_traced
 
 def simulate(
     game: Game,
-    agents: Agents,
+    agents: AbstractLaw,
     *,
     t1: RealScalarLike,
     graph: Optional[Graph] = None,
@@ -39,6 +40,7 @@ def simulate(
     xi0: Optional[ArrayLike] = None,
     estimates0: Optional[ArrayLike] = None,
     w0: Optional[ArrayLike] = None,
+    law0: Any = None,
     t0: RealScalarLike = 0.0,
     ts: Optional[ArrayLike] = None,
     num_saves: int = 201,
@@ -73,6 +75,8 @@ def simulate(
       $w(0)$ of the exosystems: shape `(N, q)`, row `i` agent `i`'s $w_i(0)$ with
       `q` the largest exosystem size (rows of smaller exosystems zero-padded), or a
       list of `N` arrays of sizes $q_i$ (padded for you).
+    - `law0`: the initial conditions of a law other than the paper's (its
+      `nejax.AbstractLaw.init` reads them; `xi0` and `estimates0` are the paper's).
     - `t0`: the initial time.
     - `ts`: save times (default `num_saves` equally spaced times in $[t_0, t_1]$).
     - `solver`: any diffrax solver (default `diffrax.Tsit5()`, which every scenario
@@ -152,7 +156,8 @@ def simulate(
             "`key` draws the Brownian motion of a noisy run, but no `noise` was given; "
             "pass `noise=nejax.Noise(...)` or drop `key`."
         )
-    y0 = loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0, w0=w0)
+    y0 = loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0, w0=w0, law0=law0)
+    require_finite_field(loop, y0)
     dtype = y0.actions.dtype
     if x_star is not None:
         x_star = equilibrium_or_given(game, x_star, dtype)

@@ -495,7 +495,13 @@ def resolve_method(method, loop, template, solver, state_size, max_linear_size, 
     """The strategy `method` stands for (`"auto"` resolved; a fixed step never
     resolves to the exact linear path, which has no step)."""
     implicit = isinstance(solver, diffrax.AbstractImplicitSolver)
+    autonomous = loop.agents.autonomous
     if method == "linear":
+        if not autonomous:
+            raise ValueError(
+                f"`method='linear'` needs an autonomous closed loop, but "
+                f"`{type(loop.agents).__name__}` depends on time; use `method='auto'`."
+            )
         if not is_affine(loop, template):
             raise ValueError(
                 "`method='linear'` needs an affine closed loop (a quadratic game), but "
@@ -508,6 +514,7 @@ def resolve_method(method, loop, template, solver, state_size, max_linear_size, 
     # game: that check is the smaller program (and `tune` shares it).
     if (
         not fixed_step
+        and autonomous
         and state_size <= max_linear_size
         and is_quadratic(loop.game)
         and is_affine(loop, template)

@@ -68,7 +68,7 @@ from . import _validate as check
 from ._agent import Agents
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, Float, Int
-from ._gains import agents_from_gains, gain_parameters, GainParameters
+from ._gains import agents_from_gains, broadcast_law, GainParameters, law_parameters
 from ._game import equilibrium_or_given, Game
 from ._graph import Graph
 from ._losses import (  # noqa: F401 (re-exported: `nejax._tune.LOSSES` etc.)
@@ -399,8 +399,8 @@ def _check_arguments(
                 + f" the set), got {type(W).__name__}; for a fixed batch or another "
                 "sampler of w(0) use `objective='mean'`."
             )
-        agents_b = agents.broadcast(game.num_agents)
-        _check_shape(W, (game.num_agents, agents_b.exosystem_size))
+        plant = ClosedLoop(game, agents).plant
+        _check_shape(W, (game.num_agents, plant.exosystem_size))
     if validation is None and not _is_sampler(W):
         raise ValueError(
             "`W` is a fixed array of w(0), so pass held-out disturbances as "
@@ -494,16 +494,18 @@ class _Problem:
     def __init__(self, game, agents, W, graphs, validation, key, settings):
         n_a = game.num_agents
         self.game, self.W, self.graphs = game, W, graphs
-        self.agents = agents.broadcast(n_a)
-        self.params0 = gain_parameters(
+        self.agents = broadcast_law(agents, n_a)
+        self.params0 = law_parameters(
             self.agents,
+            n_a,
             observer=settings["tune_observer"],
             prediction=settings["tune_prediction"],
             margin=settings["margin"],
         )
         self.initial_agents = agents_from_gains(self.params0, self.agents)
-        self.shape = (n_a, self.agents.exosystem_size)
-        self.live = live_entries(self.agents.exosystem_sizes, self.shape[1])
+        plant = ClosedLoop(game, self.agents).plant
+        self.shape = (n_a, plant.exosystem_size)
+        self.live = live_entries(plant.exosystem_sizes, self.shape[1])
         options = dict(settings["options"])
         options["x_star"] = equilibrium_or_given(
             game, options["x_star"], jnp.result_type(float)

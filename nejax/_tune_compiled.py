@@ -26,7 +26,7 @@ from ._exact import (
     QuadraticLoss,
     require_quadratic,
 )
-from ._gains import agents_from_gains, GainParameters
+from ._gains import agents_from_gains, broadcast_law, GainParameters
 from ._game import equilibrium_or_given, Game
 from ._graph import Graph
 from ._losses import loss_function
@@ -93,18 +93,6 @@ def _objective(params, agents, game, w0s, weights, graph_batch, loss_fn, options
     )
 
 
-def _params_dict(grads: GainParameters) -> dict:
-    """A `GainParameters`' arrays as a dict (what a compiled program returns)."""
-    return dict(observer=grads.observer, prediction=grads.prediction)
-
-
-def params_from_dict(arrays: dict, like: GainParameters) -> GainParameters:
-    """The inverse of `_params_dict`, with `like`'s margin."""
-    return GainParameters(
-        observer=arrays["observer"], prediction=arrays["prediction"], margin=like.margin
-    )
-
-
 # A program, so that calls with the same game, agents structure, batch shape and
 # options share one compilation (validation chunks, repeated `tune` runs, tests).
 # Validation goes through it too: a wasted backward pass is far cheaper than a compile.
@@ -113,10 +101,9 @@ def _loss_and_grad(params, agents, game, w0s, weights, graph_batch, loss_fn, opt
     """The reverse-mode counterpart of `nejax._tune_forward.forward_loss_and_grad`
     (through diffrax with `options["adjoint"]`), for any loss."""
     announce_compilation("the simulated loss and its gradient through the closed loop")
-    value, grads = eqx.filter_value_and_grad(_objective, has_aux=True)(
+    return eqx.filter_value_and_grad(_objective, has_aux=True)(
         params, agents, game, w0s, weights, graph_batch, loss_fn, options
     )
-    return value, _params_dict(grads)
 
 
 @program("nejax.tune.element_gradients")
@@ -134,8 +121,7 @@ def _element_grads(params, agents, game, w0s, graph_batch, loss_fn, options):
         return jnp.where(ok, value, jnp.nan), ok
 
     grad = jax.value_and_grad(one, argnums=(0, 1), has_aux=True)
-    (values, ok), (g_params, g_w) = jax.vmap(grad, in_axes=(None, 0))(params, w0s)
-    return (values, ok), (_params_dict(g_params), g_w)
+    return jax.vmap(grad, in_axes=(None, 0))(params, w0s)
 
 
 @program("nejax.tune.inner_update")
@@ -246,7 +232,7 @@ def tuning_loss_and_grad(
     """
     method = check.choice("method", method, ("simulated", "exact"))
     n_a = game.num_agents
-    agents = agents.broadcast(n_a)
+    agents = broadcast_law(agents, n_a)
     w0s = jnp.asarray(w0s, jnp.result_type(float))
     options = _options(
         t1, x0, v0, xi0, estimates0, num_saves, solver, rtol, atol, dt0, max_steps,
@@ -281,7 +267,7 @@ def tuning_loss_and_grad(
         (value, (_, _, failed)), grads = _loss_and_grad(
             params, agents, game, w0s, weights, graph_batch, loss_fn, options
         )
-    return (value, failed), params_from_dict(grads, params)
+    return (value, failed), grads
 
 
 def _options(
@@ -374,6 +360,16 @@ def _loss_kind(game, agents, loss, objective: str, method: str) -> str:
     The quadratic check evaluates the game's gradients (a small compile), after every
     structural check."""
     exact_loss = isinstance(loss, str) and loss in EXACT_LOSSES
+    if not isinstance(agents, Agents):
+        # The exact losses use the paper's law's error coordinates.
+        if method == "exact" or objective == "expected":
+            what = "`method='exact'`" if method == "exact" else "`objective='expected'`"
+            raise ValueError(
+                f"{what} needs the exact loss, which nejax computes for the paper's law "
+                f"(`nejax.Agents`), not for `{type(agents).__name__}`; use "
+                "`method='simulated'` with `objective='mean'` or `'worst'`."
+            )
+        return "simulated"
     agents = agents.broadcast(game.num_agents)
     rejected = agents.internal_model or not any(agents.disturbance_dims)
     if method == "simulated":

@@ -261,17 +261,14 @@ def _forward(params, agents, game, w0s, weights, graph_batch, opts, *, batched: 
     mean = jnp.where(count > 0, total / jnp.maximum(count, 1.0), jnp.nan)
     g = jnp.sum(jnp.where(use[..., None], w[..., None] * grads, 0.0), axis=(0, 1))
     g = jnp.where(count > 0, g / jnp.maximum(count, 1.0), jnp.nan)
-    out = sens.unravel_params(g)
-    return (mean, (total, count, failed)), dict(
-        observer=out.observer, prediction=out.prediction
-    )
+    return (mean, (total, count, failed)), sens.unravel_params(g)
 
 
 def forward_loss_and_grad(params, agents, game, w0s, weights, graph_batch, opts):
     """`((mean, (weighted sum, weighted count, number failed)), gradient)`: the
     weighted mean simulated loss over the successful elements of the batch `w0s`
-    (averaged over `graph_batch`) and its gradient in the `GainParameters` `params`,
-    as a dict of its arrays (`observer`, `prediction`). `opts` holds `simulate`'s
+    (averaged over `graph_batch`) and its gradient in the law's parameters `params`
+    (the paper's `GainParameters`, or another law's own). `opts` holds `simulate`'s
     options, `loss_fn` (a built-in loss) and `zero_estimate`. The batch is solved as
     one system first, one trajectory at a time when that fails."""
     out = _forward(params, agents, game, w0s, weights, graph_batch, opts, batched=True)

@@ -20,7 +20,6 @@ from ._tune_compiled import (
     _loss_and_grad,
     _quadratic_values,
     _simulated_values,
-    params_from_dict,
 )
 from ._tune_data import derive_key
 from ._tune_forward import _forward, forward_loss_and_grad
@@ -77,7 +76,7 @@ class _SimulatedMean:
             value, grads = _loss_and_grad(
                 params, p.agents, p.game, w0s, weights, g, p.loss_fn, p.options
             )
-        return value, params_from_dict(grads, params)
+        return value, grads
 
     def step(self, params, s):
         w0s, g = self.p.batches(s)
@@ -142,10 +141,7 @@ class _SimulatedWorst:
 
     def _evaluate(self, params, w0s, g):
         p = self.p
-        (values, ok), (g_params, g_w) = _element_grads(
-            params, p.agents, p.game, w0s, g, p.loss_fn, p.options
-        )
-        return (values, ok), (params_from_dict(g_params, params), g_w)
+        return _element_grads(params, p.agents, p.game, w0s, g, p.loss_fn, p.options)
 
     def step(self, params, s):
         _, g = self.p.batches(s)

@@ -66,9 +66,11 @@ from ._exact import (
     NOT_HURWITZ,
     quadratic_loss,
     QuadraticLoss,
+    require_paper_law,
     require_quadratic,
     STATUS_REASONS,
 )
+from ._gains import broadcast_law
 from ._game import equilibrium_or_given, Game
 from ._graph import check_graphs, Graph
 from ._losses import loss_function
@@ -696,17 +698,18 @@ def worst_case(
         _check_set(W, "W", "the worst case")
     method = check.choice("method", method, METHODS)
     n_a = game.num_agents if isinstance(game, Game) else None
-    ClosedLoop(game, agents)  # the types and sizes of game and agents
-    agents = agents.broadcast(n_a)
+    plant = ClosedLoop(game, agents).plant  # the types and sizes of game and agents
+    agents = broadcast_law(agents, n_a)
     graphs = _graph_batch(graphs, n_a)
     key = jax.random.key(0) if key is None else key
     check.prng_key("key", key)
-    shape = (n_a, agents.exosystem_size)
-    live = live_entries(agents.exosystem_sizes, shape[1])
+    shape = (n_a, plant.exosystem_size)
+    live = live_entries(plant.exosystem_sizes, shape[1])
     _check_shape(W, shape)
 
-    exact_ok = isinstance(loss, str) and loss in EXACT_LOSSES
+    exact_ok = isinstance(loss, str) and loss in EXACT_LOSSES and isinstance(agents, Agents)
     if method == "exact":
+        require_paper_law(agents, "`worst_case(method='exact')`")
         if not exact_ok:
             raise ValueError(
                 f"`method='exact'` needs `loss` 'ise' or 'itse', got {loss!r}; use "
@@ -778,21 +781,14 @@ def worst_case(
             f"`optax.adam(0.1)`), got {type(optimizer).__name__}."
         )
     loss_fn = loss_function(loss, where=" for the ascent path")
-    xi0_opt = xi0
     if isinstance(xi0, str):
-        _initial_observer(xi0)
-        loop = ClosedLoop(game, agents)
-        xi0_opt = (
-            loop.observer_error(loop.initial_state(x0, v0=v0))
-            if loop.agents.internal_model
-            else None
-        )
+        _initial_observer(xi0)  # checks the name; `simulate` reads it
     x_star = equilibrium_or_given(game, x_star, jnp.result_type(float))
     options = dict(
         t1=t1,
         x0=_array(x0),
         v0=_array(v0),
-        xi0=_array(xi0_opt),
+        xi0=xi0 if isinstance(xi0, str) else _array(xi0),
         estimates0=_array(estimates0),
         num_saves=check.integer("num_saves", num_saves, minimum=2),
         solver=check.solver(solver),

@@ -78,9 +78,13 @@ def test_nejax_quickstart_runs_readmes_example():
     assert quickstart.get_default("t1") == t1
 
 
-def test_nejax_quickstart_says_that_it_compiles(capsys):
+def test_nejax_quickstart_says_that_it_compiles(capsys, tmp_path, monkeypatch):
     from nejax import _cli
 
+    # An empty cache folder: the first run compiles (a filled one loads the programs
+    # stored there and compiles nothing).
+    monkeypatch.setenv("NEJAX_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("NEJAX_NO_CACHE", raising=False)
     with jax.numpy_rank_promotion("allow"):  # README's cost broadcasts `x[i] - x`
         assert _cli.main(["quickstart", "--t1", "5"]) == 0
     lines = capsys.readouterr().out.splitlines()

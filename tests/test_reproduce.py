@@ -158,4 +158,7 @@ def test_a_second_reproduce_compiles_nothing(tmp_path):
     (code1, misses1, _), (code2, misses2, hits2) = runs
     assert code1 == code2 == 0
     assert misses1 > 0  # the first run compiled (and stored) its programs
-    assert misses2 == 0 and hits2 >= misses1
+    # The second compiles nothing: it loads nejax's programs without tracing them
+    # (so it also skips the small compilations that tracing them made) and finds
+    # their executables in JAX's cache.
+    assert misses2 == 0 and hits2 > 0
