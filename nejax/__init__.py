@@ -19,6 +19,7 @@ _EXPORTS = {
     "_certify": ("AgentCheck", "Certificate", "certify", "loop_jacobian"),
     "_checkpoint": ("CheckpointError",),
     "_closed_loop": ("ClosedLoop", "LoopState"),
+    "_communication": ("EventTriggered", "Sampled"),
     "_exact": ("exact_loss", "QuadraticLoss"),
     "_gains": ("agents_from_gains", "gain_parameters", "GainParameters", "observer_poles"),
     "_game": (
@@ -61,6 +62,7 @@ _EXPORTS = {
     ),
     "_montecarlo": ("montecarlo",),
     "_montecarlo_result": ("MonteCarloResult", "MonteCarloSummary"),
+    "_network": ("GraphSchedule", "LinkFailures"),
     "_noise": ("Noise",),
     "_noise_statistics": ("NoiseStatistics",),
     "_plot": ("plot_graph", "plot_osnr", "plot_sensor"),

@@ -30,6 +30,7 @@ from ._error_coordinates import (
 )
 from ._game import equilibrium_or_given, Game, pseudo_gradient
 from ._graph import Graph
+from ._network import refuse_time_varying
 from ._program import program
 
 
@@ -547,6 +548,7 @@ def certify(
 
     **Returns:** a `Certificate`.
     """
+    refuse_time_varying(graph, "`certify`")
     loop = ClosedLoop(game, agents, graph)
     num_samples = check.integer("num_samples", num_samples, minimum=1)
     # `jax.random.PRNGKey(0)`'s data, without a compiled call to make it.

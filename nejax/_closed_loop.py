@@ -21,6 +21,7 @@ from ._game import (
 )
 from ._graph import apply_laplacian, Graph, is_connected, with_canonical_edges
 from ._law import AbstractLaw, Context, Measured, Plant, PlantState, Received
+from ._network import GraphSchedule, LinkFailures, TimeVarying, union_adjacency
 from ._program import program
 from ._validate import to_device
 
@@ -78,9 +79,10 @@ class ClosedLoop(eqx.Module):
     game: Game
     agents: Union[Agents, AbstractLaw]
     graph: Optional[Graph]
+    network: Any = None
 
     def __init__(
-        self, game: Game, agents: Union[Agents, AbstractLaw], graph: Optional[Graph] = None
+        self, game: Game, agents: Union[Agents, AbstractLaw], graph: Any = None
     ):
         if not isinstance(game, Game):
             raise TypeError(f"`game` must be a `nejax.Game`, got {type(game).__name__}.")
@@ -93,6 +95,17 @@ class ClosedLoop(eqx.Module):
             agents = _paper_agents(agents, game)
         else:
             agents = _law_with_plant(agents, game)
+        network = None
+        if isinstance(graph, TimeVarying):
+            # A time-varying graph: the loop is built on the union of its links and
+            # reads the graph at the time of each evaluation.
+            network, graph = graph, Graph(union_adjacency(graph))
+        elif isinstance(graph, (GraphSchedule, LinkFailures)):
+            raise TypeError(
+                f"`graph`: a `{type(graph).__name__}` is resolved over the horizon by "
+                "`simulate`, `montecarlo` and `tune`; pass it to them (a `ClosedLoop` "
+                "takes its resolved form)."
+            )
         if graph is not None:
             if not isinstance(graph, Graph):
                 raise TypeError(
@@ -120,6 +133,7 @@ class ClosedLoop(eqx.Module):
         self.game = game
         self.agents = agents
         self.graph = graph
+        self.network = network
 
     @property
     def partial_information(self) -> bool:
@@ -201,7 +215,9 @@ class ClosedLoop(eqx.Module):
             return (state.observer, state.estimates)
         return state.law
 
-    def vector_field(self, t, state: LoopState, args=None, *, perturbation=None) -> LoopState:
+    def vector_field(
+        self, t, state: LoopState, args=None, *, perturbation=None, broadcasts=None
+    ) -> LoopState:
         """The right-hand side of the closed loop, $\\dot y = f(y)$ ($w$ is part of
         the state): the plant driven by the law's input and the disturbance, the
         law's own state (`nejax.AbstractLaw` for the steps).
@@ -209,14 +225,18 @@ class ClosedLoop(eqx.Module):
         `perturbation`, a dict of noise values added where the library meets the law
         (`nejax._noise`): `"gradient"` (flat `(n,)`, on the measured gradients),
         `"communication"` (`(N, b)`, on each sender's broadcast as received),
-        `"actuation"` (flat `(n,)`, on the inputs). The field is affine in them."""
+        `"actuation"` (flat `(n,)`, on the inputs). The field is affine in them.
+
+        `broadcasts`: the values the agents last broadcast, `(N, b)`, which the graph
+        carries in place of the current `broadcast(t, state)` (sampled and
+        event-triggered communication, `nejax.Sampled`, `nejax.EventTriggered`)."""
         del args
         game, law, ctx = self.game, self.agents, self.context
         pert = {} if perturbation is None else perturbation
         plant = PlantState(state.actions, state.derivatives)
         own = self.law_state(state)
-        message = law.message(ctx, t, own, plant)
-        received = self._receive(message, pert.get("communication"))
+        message = law.message(ctx, t, own, plant) if broadcasts is None else broadcasts
+        received = self._receive(message, pert.get("communication"), t)
         profile = game.padded_to_flat(state.actions)
         points = law.evaluation_points(ctx, t, own, plant, received, profile)
         gradient = cost = None
@@ -251,19 +271,42 @@ class ClosedLoop(eqx.Module):
             law=law_dot,
         )
 
-    def _receive(self, message, noise) -> Received:
+    def broadcast(self, t, state: LoopState) -> Optional[Array]:
+        """What every agent broadcasts at `(t, state)`, `(N, b)` (`None` when the law
+        broadcasts nothing)."""
+        plant = PlantState(state.actions, state.derivatives)
+        return self.agents.message(self.context, t, self.law_state(state), plant)
+
+    def graph_at(self, t) -> Optional[Graph]:
+        """The communication graph at time `t` (the fixed one, or the time-varying
+        network's graph then)."""
+        if self.network is None:
+            return self.graph
+        g = self.graph
+        return Graph(self.network.adjacency_at(t), senders=g.senders, receivers=g.receivers)
+
+    def _receive(self, message, noise, t=0.0) -> Received:
         """What every agent receives of the broadcasts `message` (with `noise` on the
-        copies that reach the neighbours)."""
+        copies that reach the neighbours), over the graph at time `t`."""
         if message is None:
             return Received(None, None)
         if self.graph is None:
             return Received(message, None)
-        e = apply_laplacian(self.graph, message)
+        graph = self.graph_at(t)
+        e = apply_laplacian(graph, message)
         if noise is not None:
             # Agent j's broadcast carries noise_j: e_i gains -sum_j a_ij noise_j.
             shape = message.shape
-            e = e - (self.graph.adjacency @ noise.reshape(shape[0], -1)).reshape(shape)
+            e = e - (graph.adjacency @ noise.reshape(shape[0], -1)).reshape(shape)
         return Received(None, e)
+
+    @property
+    def jump_ts(self) -> Optional[Array]:
+        """The times at which the graph switches (for diffrax's step-size controller),
+        or `None`."""
+        if self.network is None or self.network.jump_ts.shape[0] == 0:
+            return None
+        return self.network.jump_ts
 
     def disturbance(self, state: LoopState) -> Float[Array, "agents m"]:
         """$d_i = D_i w_i$."""

@@ -52,6 +52,7 @@ from ._graph import Graph
 from ._law import AbstractLaw
 from ._linear import affine_parts, expm, flat_vector_field
 from ._lyapunov import solve_lyapunov
+from ._network import refuse_time_varying
 from ._program import program
 from ._sets import Ball, Box, check_shape, live_entries
 
@@ -344,6 +345,7 @@ def exact_loss(
             f"`agents` must be a `nejax.Agents`, got {type(agents).__name__}."
         )
     require_paper_law(agents, "`exact_loss`")
+    refuse_time_varying(graph, "`exact_loss`")
     loss = _loss_name(loss)
     horizon = _horizon(t1)
     # The structure (game, agents, graph: sizes, connectivity) on the host, before the

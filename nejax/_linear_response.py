@@ -51,6 +51,7 @@ from ._game import equilibrium_or_given, Game
 from ._graph import Graph
 from ._linear import expm, flat_vector_field
 from ._lyapunov import solve_lyapunov
+from ._network import refuse_time_varying
 from ._noise import check_noise, diffusion_matrix, Noise, top_injection
 from ._program import program
 
@@ -166,6 +167,7 @@ def stationary_covariance(
     `noise_statistics` once the transients have died out. A loop that does not
     converge has none: a `ValueError` (`stable=False` and NaN under `jit`/`vmap`).
     """
+    refuse_time_varying(graph, "`stationary_covariance`")
     loop = ClosedLoop(game, agents, graph)
     require_paper_law(agents, "`stationary_covariance`")
     if noise is None:
@@ -290,6 +292,7 @@ def frequency_response(
     once the transients have died out. A loop that does not converge has no steady
     state: a `ValueError` (`stable=False` and a NaN `H` under `jit`/`vmap`).
     """
+    refuse_time_varying(graph, "`frequency_response`")
     loop = ClosedLoop(game, agents, graph)
     require_paper_law(agents, "`frequency_response`")
     if check.is_traced(omegas):

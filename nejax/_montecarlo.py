@@ -16,10 +16,12 @@ from . import _perturbed as perturbed, _validate as check
 from ._agent import Agents
 from ._checkpoint import Checkpoint, Fingerprint, prepare_folder, versions
 from ._closed_loop import ClosedLoop, require_finite_field
+from ._communication import resolve_communication
 from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._game import cost_values, equilibrium_or_given, Game, nash_equilibrium
 from ._graph import check_graphs, Graph, with_canonical_edges
 from ._montecarlo_result import MonteCarloResult
+from ._network import GraphSchedule, LinkFailures, resolve_network
 from ._noise import Noise
 from ._noise_statistics import from_chunks
 from ._progress import progress_bar, Stopwatch
@@ -73,6 +75,7 @@ def montecarlo(
     dt0: Optional[RealScalarLike] = None,
     adaptive: Optional[bool] = None,
     burn_in: Optional[RealScalarLike] = None,
+    communication: Any = None,
 ) -> MonteCarloResult:
     """Run the closed loop of `game` and `agents` from `n` disturbances $w(0) \\in
     \\mathcal{W}$ (and on a family of graphs), and report every trajectory.
@@ -183,6 +186,10 @@ def montecarlo(
     - `adaptive`: as for `simulate` (default: a fixed step with noise).
     - `burn_in`: with noise, the time from which `noise_statistics` averages the
       stationary mean square (default `t1 / 2`).
+    - `communication`: sampled or event-triggered broadcasts (`nejax.Sampled`,
+      `nejax.EventTriggered`), as for `simulate`: each trajectory is solved on its own
+      (`method` `"auto"` or `"vmap"`), and `MonteCarloResult.messages` counts every
+      agent's broadcasts in every trajectory.
 
     **Returns:** a `MonteCarloResult`; `.summary()` gives quantiles, the worst $w(0)$
     and graph, and the fraction converged. A failing trajectory (diverged, step
@@ -215,7 +222,13 @@ def montecarlo(
     num_dev = num_local_devices(devices)
 
     key_data = None if key is None else check.prng_key("key", key)
-    mode, rep_graph, graph_key = _graph_family(graphs, game, key_data)
+    mode, rep_graph, graph_key = _graph_family(graphs, game, key_data, t1)
+    if dt is not None and mode in ("schedule", "failures"):
+        raise ValueError(
+            "`dt`: a fixed step would step across the switches of the time-varying "
+            "`graphs`; drop `dt` (the adaptive step steps to every switch)."
+        )
+    talk = _communication(communication, game, agents, rep_graph, t1, method, noise, plant_disturbance, dt)
     # Noise and disturbance-model mismatch (`nejax._perturbed`): checked here too.
     pert = _perturbation(
         game, agents, rep_graph, noise, key_data, plant_disturbance, adaptive, dt0,
@@ -247,7 +260,7 @@ def montecarlo(
                 t1=t1, num_saves=num_saves, tol=tol, method=method, solver=solver,
                 rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
                 divergence_bound=divergence_bound, max_linear_size=max_linear_size,
-                perturbation=pert,
+                perturbation=pert, communication=talk,
             )
             bar.set_description(f"montecarlo ({problem.method})")
             if explicit is None:
@@ -283,6 +296,7 @@ def _problem(
     game, agents, graphs, mode, rep_graph, graph_key, params, x_star, x0, v0, xi0,
     estimates0, law0, *, n, chunk_size, num_devices, t1, num_saves, tol, method, solver,
     rtol, atol, max_steps, divergence_bound, max_linear_size, perturbation=None, dt=None,
+    communication=None,
 ) -> tuple[Problem, ClosedLoop, int]:
     """The `Problem` of a run (Nash equilibria found, strategy chosen) and its chunk
     size."""
@@ -295,7 +309,9 @@ def _problem(
     param_batch, x_stars = _parameter_sweep(game, params, x_star, dtype)
     x_star = game.to_profile(x_stars[0])
     state_size = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(template))
-    if perturbation is None:
+    if communication is not None:  # one segmented solve per trajectory
+        method = "vmap"
+    elif perturbation is None:
         method = resolve_method(
             method, rep_loop, template, solver, state_size, max_linear_size,
             fixed_step=dt is not None,
@@ -320,7 +336,14 @@ def _problem(
     problem = Problem(
         game=game,
         agents=agents,
-        graph=with_canonical_edges(graphs) if mode in ("fixed", "stacked") else None,
+        graph=(
+            with_canonical_edges(graphs)
+            if mode in ("fixed", "stacked")
+            else rep_graph if mode == "schedule"
+            else graphs if mode == "failures"
+            else None
+        ),
+        failure_capacity=graphs.capacity(t1) if mode == "failures" else 0,
         graph_mode=mode,
         edge_probability=check.to_device(
             graphs.edge_probability if mode == "random" else 0.0, dtype
@@ -343,6 +366,9 @@ def _problem(
         check_domain=method != "linear" or has_domain(game, x_star, template),
         perturbation=perturbation,
         dt=None if dt is None else check.to_device(dt, dtype),
+        communication=None if communication is None else communication[0],
+        message_capacity=0 if communication is None else communication[1],
+        event_triggered=False if communication is None else communication[2],
     )
     return problem, rep_loop, chunk_size
 
@@ -380,6 +406,32 @@ def _run_chunks(problem, w_all, n, chunk_size, keep_ne_error, ckpt, bar) -> dict
         local[c] = loaded
         bar.update(hi - lo)
     return gather_chunks(local, num_chunks)
+
+
+def _communication(communication, game, agents, rep_graph, t1, method, noise, plant_disturbance, dt):
+    """The resolved communication model (`nejax._communication`), or None."""
+    if communication is None:
+        return None
+    talk = resolve_communication(communication, ClosedLoop(game, agents, rep_graph), 0.0, t1)
+    if talk is None:
+        return None
+    if method not in ("auto", "vmap"):
+        raise ValueError(
+            f"`communication` solves each trajectory on its own: `method` must be "
+            f"'auto' or 'vmap', got {method!r}."
+        )
+    if noise is not None or plant_disturbance is not None:
+        raise ValueError(
+            "`communication` with `noise` or `plant_disturbance` is not supported: a "
+            "held sample of white broadcast noise has no finite variance; run the "
+            "noisy loop with continuous communication."
+        )
+    if dt is not None:
+        raise ValueError(
+            "`dt`: with `communication` the solve restarts at every message with an "
+            "adaptive step; drop `dt`."
+        )
+    return talk
 
 
 def _fixed_step(dt, t1, max_steps, method, noise, plant_disturbance) -> Optional[float]:
@@ -652,10 +704,26 @@ def _parameter_sweep(game: Game, params, x_star, dtype):
     return like, jnp.stack(stars).astype(dtype)
 
 
-def _graph_family(graphs, game: Game, key_data):
-    """`(mode, representative graph, random-graph key)` of the `graphs` argument."""
+def _graph_family(graphs, game: Game, key_data, t1: float):
+    """`(mode, representative graph, random-graph key)` of the `graphs` argument (for
+    a time-varying network: its form over $[0, t_1]$, trajectory 0's history)."""
     if graphs is None:
         return "none", None, None
+    if isinstance(graphs, (GraphSchedule, LinkFailures)):
+        if graphs.num_nodes != game.num_agents:
+            raise ValueError(
+                f"`graphs`: the {type(graphs).__name__} has {graphs.num_nodes} nodes but "
+                f"the game has {game.num_agents} agents; use graphs with one node per agent."
+            )
+        if isinstance(graphs, GraphSchedule):
+            return "schedule", graphs.resolve(0.0, t1), None
+        if key_data is None:
+            raise ValueError(
+                "`key` is required with `LinkFailures`; pass `key=jax.random.key(0)`."
+            )
+        failure_key = np.asarray(jax.random.fold_in(key_data, 3)).astype(np.uint32)
+        rep = resolve_network(graphs, 0.0, t1, key_data)
+        return "failures", rep, failure_key
     if isinstance(graphs, RandomGraphs):
         if key_data is None:
             raise ValueError(
@@ -716,6 +784,8 @@ def _chunk_layout(problem: Problem, chunk_size: int, keep_ne_error: bool) -> dic
     }
     if keep_ne_error:
         layout["ne_error"] = ((B, T), "f")
+    if problem.communication is not None:
+        layout["messages"] = ((B, problem.game.num_agents), "i")
     if problem.perturbation is not None and problem.perturbation.noise is not None:
         layout.update(
             stationary_mean_square=((B,), "f"),
@@ -802,4 +872,5 @@ def _assemble(problem, chunks, n, chunk_size, w_all, graphs, graph_key, wall, st
         wall_time=float(wall),
         noise_statistics=noise_statistics,
         step=step,
+        messages=per.get("messages"),
     )

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._graph import Graph
+from ._network import GraphSchedule, LinkFailures
 from ._sets import RandomGraphs
 from ._solution import OUTCOME_NAMES, OUTCOME_SUCCESSFUL, status_name
 
@@ -88,6 +89,8 @@ class MonteCarloResult(eqx.Module):
     - `step`: the step rule of an ODE run: `{"rtol", "atol"}` (adaptive, with
       `"accuracy"` and the pilot's `"measured_error"` when the tolerance was chosen
       for `accuracy=`) or `{"dt"}` (fixed); `None` for the linear path and SDEs.
+    - `messages`: with `communication=`, the broadcasts each agent of each trajectory
+      sent, shape `(n, N)` (the one at $t_0$ included); else `None`.
     """
 
     w0: np.ndarray
@@ -110,6 +113,7 @@ class MonteCarloResult(eqx.Module):
     wall_time: float = eqx.field(static=True)
     noise_statistics: Optional[Any] = None  # a `NoiseStatistics` for a noisy run
     step: Optional[dict] = eqx.field(static=True, default=None)  # the step rule used
+    messages: Optional[np.ndarray] = None
 
     @property
     def num_trajectories(self) -> int:
@@ -389,7 +393,7 @@ class MonteCarloResult(eqx.Module):
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         plots = [("settling_histogram", self.plot_settling_histogram), ("envelope", self.plot_envelope)]
-        if self.graphs is not None and not isinstance(self.graphs, Graph):
+        if isinstance(self.graphs, RandomGraphs):
             plots.append(("settling_vs_lambda2", self.plot_settling_vs_lambda2))
         elif isinstance(self.graphs, Graph) and self.graphs.adjacency.ndim == 3:
             plots.append(("settling_vs_lambda2", self.plot_settling_vs_lambda2))
@@ -423,9 +427,12 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 def _graph_of(graphs, graph_key, i) -> Optional[Graph]:
-    """Trajectory `i`'s graph, concretely (host side)."""
+    """Trajectory `i`'s graph, concretely (host side); the union of the links of a
+    time-varying network."""
     if graphs is None:
         return None
+    if isinstance(graphs, (GraphSchedule, LinkFailures)):
+        return graphs.union()
     if isinstance(graphs, RandomGraphs):
         key = jax.random.fold_in(jnp.asarray(graph_key[:2], jnp.uint32), i)
         g = Graph.random(int(graph_key[2]), key=key, edge_probability=graphs.edge_probability)

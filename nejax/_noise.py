@@ -254,7 +254,9 @@ def top_injection(loop: ClosedLoop, padded: Array, template: LoopState) -> LoopS
     return eqx.tree_at(lambda s: (s.actions, s.derivatives), zero, (z[:, 0], z[:, 1:]))
 
 
-def channel_response(loop: ClosedLoop, channel: str, eta: Array, template: LoopState) -> LoopState:
+def channel_response(
+    loop: ClosedLoop, channel: str, eta: Array, template: LoopState, t=0.0
+) -> LoopState:
     """The derivative of the state caused by the channel's noise value `eta` (a
     vector of `channel_size` entries): the closed loop's vector field is affine in
     the noise where it enters (`ClosedLoop.vector_field`'s `perturbation`), so this is
@@ -262,7 +264,7 @@ def channel_response(loop: ClosedLoop, channel: str, eta: Array, template: LoopS
     zero = jnp.zeros_like(eta)
 
     def field(e):
-        return loop.vector_field(0.0, template, perturbation={channel: _shaped(loop, channel, e)})
+        return loop.vector_field(t, template, perturbation={channel: _shaped(loop, channel, e)})
 
     return jax.jvp(field, (zero,), (eta,))[1]
 
@@ -273,15 +275,16 @@ def _shaped(loop: ClosedLoop, channel: str, eta: Array) -> Array:
     return eta.reshape((loop.game.num_agents, -1))
 
 
-def diffusion_matrix(loop: ClosedLoop, noise: Noise, template: LoopState) -> Array:
+def diffusion_matrix(loop: ClosedLoop, noise: Noise, template: LoopState, t=0.0) -> Array:
     """$G$ of shape `(d, k)`: the noisy closed loop is $dy = f(y)\\,dt + G\\,dW$ on the
-    flattened state $y$ (`jax.flatten_util.ravel_pytree` of `template`'s structure)."""
+    flattened state $y$ (`jax.flatten_util.ravel_pytree` of `template`'s structure),
+    at time `t` (it changes with the graph of a time-varying network)."""
     blocks = []
     for channel in noise.channels:
         sigma = channel_matrix(noise, channel, loop)
 
         def column(eta, channel=channel):
-            return ravel_pytree(channel_response(loop, channel, eta, template))[0]
+            return ravel_pytree(channel_response(loop, channel, eta, template, t))[0]
 
         blocks.append(jax.vmap(column, in_axes=1, out_axes=1)(sigma))
     return jnp.concatenate(blocks, axis=1)

@@ -138,6 +138,11 @@ def perturbation(
     key_data = None if (key is None or noise is None) else check.prng_key("key", key)
     if adaptive is None:
         adaptive = noise is None
+    if not adaptive and loop.network is not None:
+        raise ValueError(
+            "a fixed step would step across the switches of the time-varying graph; "
+            "pass `adaptive=True` (a step-size controller that steps to every switch)."
+        )
     plant = resolve_plant(plant_disturbance, loop)
     mismatch = plant is not None
     if plant is None:
@@ -251,32 +256,44 @@ def solve(
     else:
         dt = fixed_step(drift, y0, plant, t0, t1, intervals, pert.dt0)
         step_dt = dt
+    jump_ts = loop.jump_ts  # a time-varying graph's switches: stepped to, not across
     if pert.noise is not None:
         G = diffusion_matrix(loop, pert.noise, state0)
+        if loop.network is not None:  # the communication noise's G follows the graph
+
+            def diffusion(t, y, args):
+                return diffusion_matrix(loop, pert.noise, state0, t)
+        else:
+
+            def diffusion(t, y, args):
+                return G
+
         k = noise_size(pert.noise, loop)
         if pert.adaptive:
             # The tree resolves 1/64 of the first step, and no step may be smaller.
             first = (t1 - t0) / 1000.0 if dt is None else jnp.minimum(dt, t1 - t0)
             tol = first / 64.0
             controller = diffrax.ClipStepSizeController(
-                diffrax.PIDController(rtol=rtol, atol=atol, dtmin=tol), step_ts=ts
+                diffrax.PIDController(rtol=rtol, atol=atol, dtmin=tol),
+                step_ts=ts,
+                jump_ts=jump_ts,
             )
             dt = first
         else:
             tol = dt / 2.0  # diffrax's advice for a fixed step
-            controller = diffrax.ConstantStepSize()
+            controller = _fixed(jump_ts)
         brownian = diffrax.VirtualBrownianTree(
             t0, t1, tol=tol, shape=(k,), key=key, levy_area=levy_area(solver)
         )
         terms = diffrax.MultiTerm(
-            diffrax.ODETerm(drift), diffrax.ControlTerm(lambda t, y, a: G, brownian)
+            diffrax.ODETerm(drift), diffrax.ControlTerm(diffusion, brownian)
         )
     else:
         terms = diffrax.ODETerm(drift)
         controller = (
-            diffrax.PIDController(rtol=rtol, atol=atol)
+            diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=jump_ts)
             if pert.adaptive
-            else diffrax.ConstantStepSize()
+            else _fixed(jump_ts)
         )
     subs = [diffrax.SubSaveAt(ts=ts, fn=lambda t, y, a: saveat_fn(t, unravel(y)))]
     if save_final:
@@ -311,6 +328,11 @@ def solve(
 
 
 @program("nejax.simulate.perturbed")
+def _fixed(jump_ts):
+    """The fixed step (refused, on the host, with a switching graph)."""
+    return diffrax.ConstantStepSize()
+
+
 def simulate_solve(
     loop: ClosedLoop,
     start,

@@ -1,5 +1,6 @@
 """`simulate`: integrate a closed loop with diffrax."""
 
+import dataclasses
 from typing import Any, Optional
 
 import diffrax
@@ -18,10 +19,12 @@ from ._closed_loop import (
     state_scale,
     stop_conditions,
 )
+from ._communication import communicating_solve, resolve_communication
 from ._custom_types import Array, ArrayLike, RealScalarLike
 from ._game import equilibrium_or_given, Game, nash_equilibrium
 from ._graph import Graph
 from ._law import AbstractLaw
+from ._network import GraphSchedule, LinkFailures, resolve_network
 from ._noise import Noise
 from ._program import program
 from ._progress import announce_compilation, compile_in_background, Stopwatch
@@ -58,6 +61,7 @@ def simulate(
     key: Optional[Array] = None,
     plant_disturbance: Any = None,
     adaptive: Optional[bool] = None,
+    communication: Any = None,
 ) -> Solution:
     """Simulate the closed loop of `game` and `agents` from $t_0$ to $t_1$.
 
@@ -66,7 +70,9 @@ def simulate(
     - `game`, `agents`: the game and the agents' dynamics.
     - `t1`: the final time.
     - `graph`: the communication graph for partial information; `None` (default) for
-      full information.
+      full information. A `nejax.GraphSchedule` switches between graphs, a
+      `nejax.LinkFailures` draws a failure history from `key` (`fold_in(key, 3)`); the
+      solver then steps to every switch, never across one (`nejax._network`).
     - `x0`, `v0`, `xi0`, `estimates0`, `w0`: initial conditions, zero by default; see
       `ClosedLoop.initial_state` for their shapes. `xi0="zero_estimate"` starts every
       observer at a zero disturbance estimate, $\\xi_i(0) = -K_i v_i^{r-1}(0)$; the
@@ -109,7 +115,8 @@ def simulate(
       steps), else chosen from the loop's fastest rate (see `nejax._perturbed`).
       `None` (default): the ODE.
     - `key`: the PRNG key of the Brownian motion (a `diffrax.VirtualBrownianTree`),
-      required with `noise`: the same key gives the same noise path.
+      required with `noise`: the same key gives the same noise path; and of the
+      failure history with a `nejax.LinkFailures` graph.
     - `plant_disturbance`: the disturbance that really acts on the plant, when it
       differs from the agents' model (`nejax._mismatch`): an `Exosystem` (shared) or
       one per agent, whose state `w0` then is (shape `(N, q_p)`), or a callable
@@ -120,13 +127,48 @@ def simulate(
       step (`rtol`, `atol`; for SDEs read the caveats in `nejax._perturbed`), `False`
       for a fixed step; default: fixed with noise, adaptive without.
 
+    - `communication`: how often the agents broadcast over the graph: `None`
+      (default) continuously, as in the paper; `nejax.Sampled(h)` at a period,
+      `nejax.EventTriggered(threshold, min_interval=...)` when the change since the
+      last message reaches a threshold (`nejax._communication`). `Solution.messages`
+      and `Solution.broadcast_times` then count them. Not with `noise` or
+      `plant_disturbance`; reverse-mode `jax.grad` works (event times are located by
+      root finding, and the gradient holds the sequence of senders fixed).
+
     **Returns:** a `Solution`. Compiled once per game, agents structure, graph
     structure and solver; `jax.jit`, `jax.vmap` (over `w0`, `x0`, graphs) and
     `jax.grad` (through `agents.K`, `agents.coefficients`) all work.
     """
-    loop = ClosedLoop(game, agents, graph)
     span_traced = is_traced((t0, t1))
     t0, t1 = check.time_span(t0, t1)
+    if isinstance(graph, (GraphSchedule, LinkFailures)):
+        if span_traced:
+            raise ValueError(
+                "`t0` and `t1` must be concrete with a time-varying `graph`: its "
+                "switching times are listed over the horizon before the solve."
+            )
+        failure_key = key
+        if isinstance(graph, LinkFailures) and noise is None:
+            key = None  # the key drew the failures; no Brownian motion
+        graph = resolve_network(graph, float(t0), float(t1), failure_key)
+    loop = ClosedLoop(game, agents, graph)
+    talk = None
+    if communication is not None:
+        if span_traced:
+            raise ValueError(
+                "`t0` and `t1` must be concrete with `communication`: the message "
+                "buffers are sized over the horizon before the solve."
+            )
+        talk = resolve_communication(communication, loop, float(t0), float(t1))
+        if talk is not None and (
+            noise is not None or plant_disturbance is not None or key is not None
+        ):
+            raise ValueError(
+                "`communication` with `noise`, `plant_disturbance` or `key` is not "
+                "supported: broadcast noise is white in continuous time, and a held "
+                "sample of white noise has no finite variance; simulate the noisy loop "
+                "with continuous communication, or the sampled loop without noise."
+            )
     if ts is None:
         num_saves = check.integer("num_saves", num_saves, minimum=2)
     elif not is_traced(ts):
@@ -187,6 +229,12 @@ def simulate(
         relative=relative,
         check_span=span_traced,
     )
+    if talk is not None:
+        return _simulate_communicating(
+            loop, y0, t0, t1, ts, x_star, rtol, atol, divergence_bound, talk,
+            solver=solver, max_steps=max_steps, relative=relative, throw=throw,
+            traced=traced, progress=progress,
+        )
     with Stopwatch("nejax.simulate", "the closed loop", enabled=progress) as watch:
         if x_star is None:
             # Newton starts from the initial actions, which checks the costs there.
@@ -215,6 +263,36 @@ def simulate(
                     "actions; start inside the cost's domain."
                 )
         solution = solution_from_plain(fields)
+        if progress:
+            jax.block_until_ready(solution)
+    if throw and not traced and not bool(solution.succeeded):
+        raise RuntimeError(
+            f"simulate: the solve failed ({solution.status}); raise `max_steps`, loosen "
+            "`rtol`/`atol`, or pass `throw=False` to get the `Solution` with its status."
+        )
+    if progress and not watch.announced:
+        watch.say(f"ran in {watch.run_s:.2f} s (compiled already)")
+    return solution
+
+
+def _simulate_communicating(
+    loop, y0, t0, t1, ts, x_star, rtol, atol, divergence_bound, talk, *, solver,
+    max_steps, relative, throw, traced, progress,
+) -> Solution:
+    schedule, capacity, event_triggered = talk
+    game = loop.game
+    with Stopwatch("nejax.simulate", "the closed loop", enabled=progress) as watch:
+        if x_star is None:
+            x_star = nash_equilibrium(game, _initial_actions(game, y0))
+        fields, messages, times = communicating_solve(
+            loop, y0, t0, t1, ts, x_star, rtol, atol, divergence_bound, schedule,
+            solver=solver, max_steps=max_steps, capacity=capacity,
+            event_triggered=event_triggered, relative=relative,
+        )
+        solution = solution_from_plain(fields)
+        solution = dataclasses.replace(
+            solution, messages=messages, broadcast_times=times
+        )
         if progress:
             jax.block_until_ready(solution)
     if throw and not traced and not bool(solution.succeeded):
@@ -283,6 +361,7 @@ def _solve(
     def field(t, y, args):
         return ravel_pytree(loop.vector_field(t, unravel(y)))[0]
 
+    # A switching graph: diffrax steps to every switch (`jump_ts`), never across one.
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
         solver,
@@ -291,7 +370,7 @@ def _solve(
         dt0,
         flat0,
         saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=loop.jump_ts),
         max_steps=max_steps,
         adjoint=adjoint,
         throw=throw,

@@ -70,6 +70,11 @@ class Solution(eqx.Module):
       trajectory left the cost's domain (a cost turned NaN/inf at the actions), 3 it
       diverged (a state grew past `simulate`'s `divergence_bound` or became
       non-finite). `status` names it.
+    - `messages`: with sampled or event-triggered communication (`communication=`),
+      the broadcasts each agent sent over the horizon, shape `(N,)` (the one at $t_0$
+      included); `None` for continuous communication.
+    - `broadcast_times`: their times, shape `(N, capacity)`, padded with `inf`;
+      `inter_event_times(i)` lists agent `i`'s intervals.
     """
 
     ts: Float[Array, " times"]
@@ -87,6 +92,29 @@ class Solution(eqx.Module):
     result: diffrax.RESULTS
     stats: dict
     outcome: Optional[Array] = None
+    messages: Optional[Array] = None
+    broadcast_times: Optional[Array] = None
+
+    def inter_event_times(self, agent: int) -> np.ndarray:
+        """The intervals between agent `agent`'s consecutive broadcasts (host, numpy)."""
+        if self.broadcast_times is None:
+            raise ValueError(
+                "inter_event_times: this run communicated continuously; simulate with "
+                "`communication=nejax.Sampled(...)` or `nejax.EventTriggered(...)`."
+            )
+        times = np.asarray(self.broadcast_times)
+        if times.ndim != 2:
+            raise ValueError(
+                "inter_event_times: this `Solution` is a batch; index one element first "
+                "(`jax.tree_util.tree_map(lambda x: x[k], solution)`)."
+            )
+        agent = int(agent)
+        if not 0 <= agent < times.shape[0]:
+            raise ValueError(
+                f"inter_event_times: `agent` must be in [0, {times.shape[0]}), got {agent}."
+            )
+        row = times[agent]
+        return np.diff(row[np.isfinite(row)])
 
     @property
     def succeeded(self) -> Array:

@@ -57,7 +57,7 @@ class Problem(eqx.Module):
     game: Game
     agents: Agents
     graph: Optional[Graph]
-    graph_mode: str = eqx.field(static=True)  # none | fixed | stacked | random
+    graph_mode: str = eqx.field(static=True)  # none | fixed | stacked | random | schedule | failures
     edge_probability: Array
     graph_key: Optional[Array]
     param_batch: Any  # None, or the game's params with a leading axis P
@@ -77,11 +77,20 @@ class Problem(eqx.Module):
     perturbation: Any = None
     # The fixed step of the ODE path (`diffrax.ConstantStepSize`), or None: adaptive.
     dt: Optional[Array] = None
+    # Link failures: the switches per link a history holds.
+    failure_capacity: int = eqx.field(static=True, default=0)
+    # Sampled or event-triggered communication (`nejax._communication`), or None.
+    communication: Any = None
+    message_capacity: int = eqx.field(static=True, default=0)
+    event_triggered: bool = eqx.field(static=True, default=False)
 
     @property
     def varying(self) -> bool:
         """Whether the closed loop differs between trajectories (graphs or params)."""
-        return self.graph_mode in ("stacked", "random") or self.param_batch is not None
+        return (
+            self.graph_mode in ("stacked", "random", "failures")
+            or self.param_batch is not None
+        )
 
 
 
@@ -90,8 +99,11 @@ def graph_for(problem: Problem, idx) -> Optional[Graph]:
     mode = problem.graph_mode
     if mode == "none":
         return None
-    if mode == "fixed":
+    if mode in ("fixed", "schedule"):
         return problem.graph
+    if mode == "failures":
+        key = jax.random.fold_in(problem.graph_key, idx)
+        return problem.graph.history(key, problem.ts[-1], problem.failure_capacity)
     if mode == "stacked":
         count = problem.graph.adjacency.shape[0]
         return jax.tree_util.tree_map(lambda a: a[idx % count], problem.graph)
@@ -151,14 +163,17 @@ def _consensus_vector(loop: ClosedLoop, y: LoopState) -> Array:
 # `ne` (B, T), `consensus` (B,), `actions` (B, *profile), `code` (B,), `lambda2` (B,).
 
 
-def _step_rule(problem: Problem, norm=None):
+def _step_rule(problem: Problem, norm=None, jump_ts=None):
     """`(stepsize_controller, dt0)` of the ODE path: the fixed step `problem.dt`, or
     a PID controller on `rtol`, `atol` (with `norm` for a batch carried in the
-    state)."""
-    if problem.dt is not None:
+    state); either steps to every switch of a time-varying graph (`jump_ts`)."""
+    if problem.dt is not None:  # refused on the host with a switching graph
         return diffrax.ConstantStepSize(), problem.dt
     options = {} if norm is None else dict(norm=norm)
-    return diffrax.PIDController(rtol=problem.rtol, atol=problem.atol, **options), None
+    return (
+        diffrax.PIDController(rtol=problem.rtol, atol=problem.atol, jump_ts=jump_ts, **options),
+        None,
+    )
 
 
 def _diffrax_one(problem: Problem, idx, w):
@@ -181,7 +196,7 @@ def _diffrax_one(problem: Problem, idx, w):
         event = diffrax.Event(
             (lambda t, y, a, **kw: left(y), lambda t, y, a, **kw: beyond(y))
         )
-    controller, dt0 = _step_rule(problem)
+    controller, dt0 = _step_rule(problem, jump_ts=loop.jump_ts)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(loop.vector_field),
         problem.solver,
@@ -207,9 +222,41 @@ def _diffrax_one(problem: Problem, idx, w):
     )
 
 
+def _held_one(problem: Problem, idx, w):
+    """One trajectory with sampled or event-triggered communication."""
+    from ._communication import held_broadcast_run
+
+    loop = loop_for(problem, idx)
+    x_star = x_star_for(problem, idx)
+    y0 = _with_w(problem.template, w)
+    ts = problem.ts
+    bound = None
+    if problem.divergence_bound is not None:
+        bound = problem.divergence_bound * (
+            state_scale(y0) + jnp.max(jnp.abs(problem.x_stars))
+        )
+    run = held_broadcast_run(
+        loop, y0, ts[0], ts[-1], ts, problem.rtol, problem.atol, bound,
+        problem.communication, solver=problem.solver, max_steps=problem.max_steps,
+        capacity=problem.message_capacity, event_triggered=problem.event_triggered,
+    )
+    ne = jax.vmap(lambda y: _ne_error(loop, y, x_star))(run.ys)
+    y1 = jax.tree_util.tree_map(lambda a: a[-1], run.ys)
+    return dict(
+        ne=ne,
+        consensus=jnp.linalg.norm(_consensus_vector(loop, y1)),
+        actions=_final_actions(loop, y1),
+        code=jnp.asarray(run.result._value, jnp.int32),
+        outcome=run.outcome,
+        lambda2=_lambda2(problem, loop),
+        messages=run.messages,
+    )
+
+
 def _vmap_batch(problem: Problem, batch):
     idx, w = batch
-    return jax.vmap(lambda i, wi: _diffrax_one(problem, i, wi))(idx, w)
+    one = _diffrax_one if problem.communication is None else _held_one
+    return jax.vmap(lambda i, wi: one(problem, i, wi))(idx, w)
 
 
 def _batch_max_rms(tree) -> Array:
@@ -264,7 +311,8 @@ def _batched_state(problem: Problem, batch):
             return jnp.any(jax.vmap(diverged)(ys, bounds))
 
         event = diffrax.Event((any_left, any_diverged))
-    controller, dt0 = _step_rule(problem, norm=_batch_max_rms)
+    # One graph schedule for the chunk (per-trajectory failures run with `vmap`).
+    controller, dt0 = _step_rule(problem, norm=_batch_max_rms, jump_ts=base.jump_ts)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
         problem.solver,
@@ -438,6 +486,8 @@ def compute_chunk(problem: Problem, idx, w, valid, maps):
         outcome=out["outcome"],
         lambda2=out["lambda2"],
     )
+    if "messages" in out:
+        per["messages"] = out["messages"]
     per["ne_error"] = ne
     v = valid[:, None]
     # An error of exactly 0 (a start at the NE) enters the geometric mean as 1e-300.
@@ -508,6 +558,12 @@ def resolve_method(method, loop, template, solver, state_size, max_linear_size, 
                 "its Jacobian differs between two random states; use `method='auto'`."
             )
         return "linear"
+    if method == "batched" and loop.network is not None and _per_trajectory_network(loop):
+        raise ValueError(
+            "`method='batched'` shares one step size over a chunk, but every trajectory "
+            "has its own link failures (switching times); use `method='vmap'` or "
+            "'auto'."
+        )
     if method != "auto":
         return method
     # The loop reads the game's gradients, so it can only be affine for a quadratic
@@ -520,4 +576,12 @@ def resolve_method(method, loop, template, solver, state_size, max_linear_size, 
         and is_affine(loop, template)
     ):
         return "linear"
-    return "vmap" if implicit else "batched"
+    if implicit or (loop.network is not None and _per_trajectory_network(loop)):
+        return "vmap"
+    return "batched"
+
+
+def _per_trajectory_network(loop) -> bool:
+    from ._network import FailureHistory
+
+    return isinstance(loop.network, FailureHistory)

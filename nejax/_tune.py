@@ -79,11 +79,12 @@ from ._losses import (  # noqa: F401 (re-exported: `nejax._tune.LOSSES` etc.)
     LOSSES,
     terminal_error,
 )
+from ._network import GraphSchedule, refuse_time_varying
 from ._progress import progress_bar, Stopwatch
 from ._sets import Ball, Box, live_entries
 from ._solution import Solution
 from ._tune_compiled import _loss_kind, _options, forward_options, gradient_method
-from ._tune_data import _Batches, _draw, _draw_graphs, _is_sampler
+from ._tune_data import _Batches, _draw, _draw_graphs, _is_sampler, refuse_link_failures
 from ._tune_objectives import _ENGINES
 from ._worst_case import _check_shape
 
@@ -343,6 +344,12 @@ def tune(
     says whether the training loss was exact or simulated.
     """
     settings = _check_arguments(**locals())
+    refuse_link_failures(graphs)
+    if isinstance(graphs, GraphSchedule):
+        # The exact losses assume one fixed graph: a schedule is simulated.
+        if method == "exact":
+            refuse_time_varying(graphs, "`tune(method='exact')`")
+        method = "simulated"
     kind = _loss_kind(game, agents, loss, objective, method)
     start = time.perf_counter()
     # The bar exists from here, so that its clock includes the Nash equilibrium, the
@@ -493,6 +500,10 @@ class _Problem:
 
     def __init__(self, game, agents, W, graphs, validation, key, settings):
         n_a = game.num_agents
+        if isinstance(graphs, GraphSchedule):
+            # A fixed schedule over the horizon, as a batch of one.
+            t1 = float(settings["options"]["t1"])
+            graphs = jax.tree_util.tree_map(lambda a: a[None], graphs.resolve(0.0, t1))
         self.game, self.W, self.graphs = game, W, graphs
         self.agents = broadcast_law(agents, n_a)
         self.params0 = law_parameters(

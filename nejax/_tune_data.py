@@ -8,6 +8,7 @@ import jax.numpy as jnp
 
 from ._custom_types import Array
 from ._graph import check_graphs, Graph
+from ._network import LinkFailures, SwitchingGraph
 from ._sets import Ball, Box, sample_w
 
 
@@ -70,11 +71,25 @@ def _as_batch(graph: Graph) -> Graph:
     return jax.tree_util.tree_map(lambda x: x[None], graph)
 
 
+def refuse_link_failures(graphs) -> None:
+    """`tune` trains on a fixed schedule: random failures are refused."""
+    if isinstance(graphs, LinkFailures):
+        raise ValueError(
+            "`graphs`: `tune` needs a fixed schedule (a `Graph`, a `Graph.stack` batch "
+            "or a `GraphSchedule`): random `LinkFailures` would change the loss at "
+            "every draw; tune on a `GraphSchedule`, then check the gains under "
+            "failures with `nejax.montecarlo`."
+        )
+
+
 def _draw_graphs(graphs, key, n_agents: int, salts=()) -> Optional[Graph]:
     """A stacked batch of graphs (leading axis), or `None` for full information; a
     callable family is called with `derive_key(key, salts)`."""
     if graphs is None:
         return None
+    if isinstance(graphs, SwitchingGraph):  # a schedule, resolved by `tune`
+        return graphs
+    refuse_link_failures(graphs)
     if not isinstance(graphs, Graph) and callable(graphs):
         graphs = graphs(derive_key(key, salts))
     if not isinstance(graphs, Graph):

@@ -103,9 +103,9 @@ class _Sensitivities:
         S0 = jax.vmap(lambda d: jax.jvp(lambda a: ravel_pytree(state(a))[0], (self.A0,), (d,))[1])(self.dA)
         return y0, S0, unravel
 
-    def field(self, graph, y, S, unravel):
+    def field(self, t, graph, y, S, unravel):
         def flat_field(y, diff):
-            return ravel_pytree(self.loop(diff, graph).vector_field(0.0, unravel(y)))[0]
+            return ravel_pytree(self.loop(diff, graph).vector_field(t, unravel(y)))[0]
 
         dy = flat_field(y, self.A0)
         dS = jax.vmap(lambda s, d: jax.jvp(flat_field, (y, self.A0), (s, d))[1])(S, self.dA)
@@ -143,7 +143,7 @@ class _Sensitivities:
         return stop_conditions(self.game, bound), bound
 
 
-def _solve(field, y0, ts, opts, *, event=None, norm=None, save):
+def _solve(field, y0, ts, opts, *, event=None, norm=None, save, jump_ts=None):
     options = {} if norm is None else dict(norm=norm)
     return diffrax.diffeqsolve(
         diffrax.ODETerm(field),
@@ -154,7 +154,7 @@ def _solve(field, y0, ts, opts, *, event=None, norm=None, save):
         y0,
         saveat=diffrax.SaveAt(ts=ts, fn=save),
         stepsize_controller=diffrax.PIDController(
-            rtol=opts["rtol"], atol=opts["atol"], **options
+            rtol=opts["rtol"], atol=opts["atol"], jump_ts=jump_ts, **options
         ),
         max_steps=opts["max_steps"],
         throw=False,
@@ -183,9 +183,10 @@ def _each(sens: _Sensitivities, w0s, graphs, ts):
                 )
             )
         sol = _solve(
-            lambda t, z, a: sens.field(graph, z[0], z[1], unravel),
+            lambda t, z, a: sens.field(t, graph, z[0], z[1], unravel),
             (y0, S0), ts, sens.opts, event=event,
             save=lambda t, z, a: sens.error(z[0], z[1], unravel),
+            jump_ts=sens.loop(sens.A0, graph).jump_ts,
         )
         value, grad = sens.loss(sol.ts, *sol.ys)
         outcome = outcome_code(sol.result, sol.event_mask if event is not None else None)
@@ -211,7 +212,7 @@ def _together(sens: _Sensitivities, w0s, graphs, ts):
 
     def field(t, z, a):
         return jax.vmap(
-            lambda g, y, S: sens.field(g, y, S, unravel), in_axes=field_axes
+            lambda g, y, S: sens.field(t, g, y, S, unravel), in_axes=field_axes
         )(graphs, *z)
 
     def save(t, z, a):
@@ -230,7 +231,12 @@ def _together(sens: _Sensitivities, w0s, graphs, ts):
             return jnp.any(jax.vmap(lambda y, b: diverged(unravel(y), b))(z[0], bounds))
 
         event = diffrax.Event((any_left, any_diverged))
-    sol = _solve(field, (y0, S0), ts, sens.opts, event=event, norm=_batch_max_rms, save=save)
+    # A schedule is the same for every trajectory: its switches are the first's.
+    jump_ts = sens.loop(sens.A0, first).jump_ts
+    sol = _solve(
+        field, (y0, S0), ts, sens.opts, event=event, norm=_batch_max_rms, save=save,
+        jump_ts=jump_ts,
+    )
     e2, de2 = sol.ys  # (T, M), (T, M, P)
     values, grads = jax.vmap(lambda e, d: sens.loss(sol.ts, e, d), in_axes=(1, 1))(e2, de2)
     outcome = outcome_code(sol.result, sol.event_mask if event is not None else None)

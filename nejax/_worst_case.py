@@ -74,6 +74,7 @@ from ._gains import broadcast_law
 from ._game import equilibrium_or_given, Game
 from ._graph import check_graphs, Graph
 from ._losses import loss_function
+from ._network import GraphSchedule, LinkFailures, refuse_time_varying
 from ._program import Program, program
 from ._sets import Ball, Box, live_entries, sample_w
 from ._simulate import simulate
@@ -520,7 +521,10 @@ def _unit_map(W, live: np.ndarray):
     return to_w, project, to_u
 
 
-def _batch_of_graphs(graphs):
+def _batch_of_graphs(graphs, t1: float):
+    if isinstance(graphs, GraphSchedule):
+        resolved = graphs.resolve(0.0, t1)
+        return jax.tree_util.tree_map(lambda x: x[None], resolved)
     if graphs is not None and graphs.adjacency.ndim == 2:
         return jax.tree_util.tree_map(lambda x: x[None], graphs)
     return graphs
@@ -585,7 +589,7 @@ def _ascent(
     starts = jnp.concatenate([to_w(jnp.zeros(shape))[None], draws])
     u0 = jax.vmap(lambda w: project(to_u(w)))(starts)
     starts = jax.vmap(to_w)(u0)
-    graph_batch = _batch_of_graphs(graphs)
+    graph_batch = _batch_of_graphs(graphs, float(options["t1"]))
     live_key = tuple(map(tuple, live.tolist()))  # hashable: static under `filter_jit`
     state = jax.vmap(optimizer.init)(u0)
     u = u0
@@ -707,9 +711,15 @@ def worst_case(
     live = live_entries(plant.exosystem_sizes, shape[1])
     _check_shape(W, shape)
 
-    exact_ok = isinstance(loss, str) and loss in EXACT_LOSSES and isinstance(agents, Agents)
+    exact_ok = (
+        isinstance(loss, str)
+        and loss in EXACT_LOSSES
+        and isinstance(agents, Agents)
+        and not isinstance(graphs, (GraphSchedule, LinkFailures))
+    )
     if method == "exact":
         require_paper_law(agents, "`worst_case(method='exact')`")
+        refuse_time_varying(graphs, "`worst_case(method='exact')`")
         if not exact_ok:
             raise ValueError(
                 f"`method='exact'` needs `loss` 'ise' or 'itse', got {loss!r}; use "
@@ -861,9 +871,18 @@ def _array(value):
     return jnp.asarray(value, jnp.result_type(float))
 
 
-def _graph_batch(graphs, n_agents: int) -> Optional[Graph]:
+def _graph_batch(graphs, n_agents: int):
     if graphs is None:
         return None
+    if isinstance(graphs, LinkFailures):
+        raise ValueError(
+            "`worst_case` needs a deterministic loss of w(0), and `LinkFailures` makes "
+            "it random; give the `GraphSchedule` of one drawn history, or average "
+            "`nejax.montecarlo` runs over failures at the w(0) found on the union graph."
+        )
+    if isinstance(graphs, GraphSchedule):
+        check_graphs(graphs.union(), n_agents)
+        return graphs
     if not isinstance(graphs, Graph):
         raise TypeError(
             "`graphs` must be None, a `nejax.Graph` or a `Graph.stack` batch, got "
