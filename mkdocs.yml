@@ -132,6 +132,8 @@ nav:
       - Checkpoints: guides/checkpoints.md
       - Compilation cache: guides/compilation-cache.md
       - Robustness (noise, mismatch): guides/robustness.md
+      - Write your own algorithm: guides/your-own-law.md
+      - Networks as they are: guides/networks.md
   - Command line: cli.md
   - The paper's experiments: paper.md
   - The paper, in our words: paper-notes.md
@@ -143,12 +145,16 @@ nav:
       - Your own game: notebooks/05_your_own_game.ipynb
       - Robustness: notebooks/06_robustness.ipynb
       - Worst cases and robust tuning: notebooks/07_robust_tuning.ipynb
+      - Four laws on one game: notebooks/08_laws.ipynb
+      - Communication and failing links: notebooks/09_networks.ipynb
   - API reference:
       - Overview: api/index.md
       - Games: api/game.md
       - Graphs: api/graph.md
+      - Networks: api/networks.md
       - Disturbances: api/disturbance.md
       - Agents: api/agents.md
+      - Laws: api/laws.md
       - Closed loop: api/closed-loop.md
       - simulate and Solution: api/simulate.md
       - Monte-Carlo: api/montecarlo.md

@@ -327,8 +327,8 @@ class Agents(AbstractLaw):
         return jnp.broadcast_to(flat, (ctx.num_agents, ctx.num_actions))
 
     def rhs(self, ctx, t, state, plant, measured: Measured, received: Received):
-        """$u_i = -\\nabla_iJ_i(\\boldsymbol{\\gamma}^i) - \\sigma_i / c_{r-1} - R_i e_i
-        - D_i(K_i v_i^{r-1} + \\xi_i)$, the observer and the estimates."""
+        """$u_i = -\\nabla_iJ_i(\\boldsymbol{\\gamma}^i) - \\sigma_i / c_{r-1} - R_i e_i -
+        D_i(K_i v_i^{r-1} + \\xi_i)$, the observer and the estimates."""
         observer, _ = state
         _, sigma, top, divisor = self._chain_terms(plant)
         if ctx.partial_information:

@@ -291,7 +291,12 @@ def held_broadcast_run(
     event_triggered: bool,
 ) -> HeldRun:
     """The closed loop with broadcasts held between communication instants, as a
-    sequence of `diffeqsolve` segments (traceable; `jax.vmap` runs a batch)."""
+    sequence of `diffeqsolve` segments (traceable; `jax.vmap` runs a batch).
+
+    `capacity > 0` records each agent's first `capacity` message times and bounds the
+    segments statically (reverse-mode differentiable, for `simulate`); `capacity = 0`
+    records none and bounds the segments by a traced count, so that periods,
+    thresholds and minimum intervals share one program (`montecarlo`)."""
     n = loop.game.num_agents
     flat0, unravel = ravel_pytree(y0)
     dtype = flat0.dtype
@@ -312,7 +317,7 @@ def held_broadcast_run(
 
     held0 = broadcast(t0, flat0)
     agents = jnp.arange(n)
-    times0 = jnp.full((n, capacity), jnp.inf, dtype).at[:, 0].set(t0)
+    times0 = jnp.full((n, max(capacity, 1)), jnp.inf, dtype).at[:, 0].set(t0)
     first = jnp.where(schedule.offset > 0, t0 + schedule.offset, t0 + schedule.period)
     saved = ts <= t0
     ys0 = jnp.where(saved[:, None], flat0[None, :], jnp.inf)
@@ -333,8 +338,22 @@ def held_broadcast_run(
     )
     num_saves = ts.shape[0]
 
+    # Each segment ends at a message, a save time or a minimum interval's end, so
+    # this many segments cover the horizon; the loop stops at `t1` long before.
+    if capacity > 0:
+        max_segments = num_saves + 2 * n * capacity + 2
+    else:
+        span = t1 - t0
+        per_agent = jnp.where(
+            jnp.isfinite(schedule.period),
+            jnp.ceil(span / schedule.period),
+            jnp.floor(span / jnp.where(schedule.min_interval > 0, schedule.min_interval, jnp.inf)),
+        )
+        segment_limit = num_saves + 2 * n * (jnp.max(per_agent) + 2) + 2
+
     def running(c):
-        return (c["t"] < t1) & (c["outcome"] == OUTCOME_SUCCESSFUL)
+        go = (c["t"] < t1) & (c["outcome"] == OUTCOME_SUCCESSFUL)
+        return go if capacity > 0 else go & (c["segments"] < segment_limit)
 
     def segment(c):
         t = c["t"]
@@ -419,7 +438,7 @@ def held_broadcast_run(
         b = broadcast(t_e, y_e)
         shape = (n,) + (1,) * (b.ndim - 1)
         held = jnp.where(sends.reshape(shape), b, held)
-        slot = jnp.minimum(c["count"], capacity - 1)
+        slot = jnp.minimum(c["count"], max(capacity, 1) - 1)
         times = c["times"].at[agents, slot].set(
             jnp.where(sends, t_e, c["times"][agents, slot])
         )
@@ -441,12 +460,12 @@ def held_broadcast_run(
             segments=c["segments"] + 1,
         )
 
-    # Each segment ends at a message, a save time or a minimum interval's end, so
-    # this many segments cover the horizon; the loop stops at `t1` long before.
-    max_segments = num_saves + 2 * n * capacity + 2
-    final = eqxi.while_loop(
-        running, segment, init, max_steps=max_segments, kind="checkpointed"
-    )
+    if capacity > 0:
+        final = eqxi.while_loop(
+            running, segment, init, max_steps=max_segments, kind="checkpointed"
+        )
+    else:
+        final = jax.lax.while_loop(running, segment, init)
     stats = dict(
         num_steps=final["steps"][0],
         num_accepted_steps=final["steps"][1],

@@ -367,7 +367,8 @@ def _problem(
         perturbation=perturbation,
         dt=None if dt is None else check.to_device(dt, dtype),
         communication=None if communication is None else communication[0],
-        message_capacity=0 if communication is None else communication[1],
+        # No message times are kept, so periods and thresholds share one program.
+        message_capacity=0,
         event_triggered=False if communication is None else communication[2],
     )
     return problem, rep_loop, chunk_size

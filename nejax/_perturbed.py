@@ -327,12 +327,12 @@ def solve(
     return sol, sol.ys[0], final, step_dt
 
 
-@program("nejax.simulate.perturbed")
 def _fixed(jump_ts):
     """The fixed step (refused, on the host, with a switching graph)."""
     return diffrax.ConstantStepSize()
 
 
+@program("nejax.simulate.perturbed")
 def simulate_solve(
     loop: ClosedLoop,
     start,

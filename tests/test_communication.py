@@ -154,3 +154,21 @@ def test_montecarlo_with_communication_reports_messages_per_trajectory():
     messages = np.asarray(res.messages)
     assert messages.shape == (4, 5)
     assert np.all(messages >= 1) and len({tuple(m) for m in messages}) > 1
+    one = nx.simulate(
+        game, agents, t1=5.0, graph=kw["graph"], x0=kw["x0"], xi0=kw["xi0"],
+        estimates0=kw["estimates0"], w0=res.w0[2], num_saves=11,
+        communication=nx.EventTriggered(0.05, min_interval=0.01),
+    )
+    np.testing.assert_array_equal(np.asarray(one.messages), messages[2])
+    # No message times are kept in a batch, so another minimum interval (which sizes
+    # simulate's buffer of times) is the same program.
+    with COMPILES as c:
+        again = nx.montecarlo(
+            game, agents, nx.Box(-1.0, 1.0), 4, key=jax.random.key(0), t1=5.0,
+            graphs=kw["graph"], x0=kw["x0"], xi0=kw["xi0"], estimates0=kw["estimates0"],
+            communication=nx.EventTriggered(0.2, min_interval=0.003), num_saves=11,
+            progress=False,
+        )
+    assert c.count == 0
+    fewer = np.asarray(again.messages)
+    assert np.all(again.succeeded) and np.all(fewer <= messages) and fewer.sum() < messages.sum()

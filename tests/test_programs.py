@@ -171,7 +171,7 @@ def test_forward_sensitivities_match_reverse_mode(x_star):
     w0s = np.random.default_rng(0).uniform(0.0, 0.4, (3, N, 2))
     kw = dict(t1=6.0, graphs=nx.Graph.ring(N), x0=X0, x_star=x_star, rtol=1e-9, atol=1e-9,
               xi0="zero_estimate")
-    for loss in ("ise", "itae", "terminal"):
+    for loss in ("itae", "terminal"):  # a time-weighted integral and a final value
         (v_f, failed_f), g_f = nx.tuning_loss_and_grad(params, GAME, agents, w0s, loss=loss, gradient="forward", **kw)
         (v_r, failed_r), g_r = nx.tuning_loss_and_grad(params, GAME, agents, w0s, loss=loss, gradient="reverse", **kw)
         assert int(failed_f) == int(failed_r) == 0

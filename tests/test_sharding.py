@@ -34,9 +34,19 @@ def _script(body: str) -> str:
     return _SETUP.format(tests=TESTS) + textwrap.dedent(body)
 
 
+def _child_env() -> dict:
+    """This process's environment without its host device count (a child sets its
+    own), and with the other XLA flags (conftest.py's), so that the child compiles
+    the same programs as the parent."""
+    env = dict(os.environ)
+    flags = [f for f in env.pop("XLA_FLAGS", "").split() if "device_count" not in f]
+    if flags:
+        env["XLA_FLAGS"] = " ".join(flags)
+    return env
+
+
 def _python(script: str, env=None, **kwargs):
-    full_env = dict(os.environ)
-    full_env.pop("XLA_FLAGS", None)
+    full_env = _child_env()
     full_env.update(env or {})
     return subprocess.Popen(
         [sys.executable, "-c", script],
@@ -74,7 +84,8 @@ def test_shard_map_over_two_cpu_devices():
     print(json.dumps({"diffs": diffs, "status": list(res.status),
                       "final": res.final_ne_error.tolist()}))
     """
-    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    flags = _child_env().get("XLA_FLAGS", "")
+    env = {"XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2".strip()}
     out = json.loads(_finish(_python(_script(body), env)).strip().splitlines()[-1])
     assert all(d <= 1e-13 for d in out["diffs"].values()), out["diffs"]
     assert out["status"] == ["successful", "left_domain", "successful"]
@@ -112,8 +123,7 @@ def test_two_processes_match_one(tmp_path):
     script = prelude + _script(body)
     procs = [
         subprocess.Popen([sys.executable, "-c", script, str(p)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, env={k: v for k, v in os.environ.items()
-                                                      if k != "XLA_FLAGS"})
+                         stderr=subprocess.PIPE, env=_child_env())
         for p in range(2)
     ]
     for p in procs:
