@@ -17,6 +17,7 @@ import math
 import pathlib
 import re
 
+import numpy as np
 import pytest
 
 
@@ -125,10 +126,28 @@ def measured_06(out: str) -> dict:
     return m
 
 
+def measured_09(out: str) -> dict:
+    rows = {}
+    pattern = r"^(internal model|gradient play)\s+(eps|h) = (\S+)\s+(\d+)\s+(\S+)\s+(\S+)\s+(\S+)"
+    for match in _find(pattern, out, "communication rows"):
+        rows[match[1], match[2], float(match[3])] = dict(
+            messages=float(match[4]), settle=float(match[6]), final=float(match[7])
+        )
+    pattern = r"^(internal model|gradient play)\s+([0-9.]+)\s+([0-9.]+)\s+\S+\s+(\S+)\s+(\S+)$"
+    for match in _find(pattern, out, "failure rows"):
+        rows[match[1], "up", float(match[3])] = dict(settle=float(match[4]), final=float(match[5]))
+    continuous = _find(r"^(internal model|gradient play)\s+continuous: ISE \S+, settling (\S+), "
+                       r"error at T (\S+)$", out, "continuous rows")
+    for match in continuous:
+        rows[match[1], "continuous", 0.0] = dict(settle=float(match[2]), final=float(match[3]))
+    return rows
+
+
 MEASURED = {
     "02_sensor_network.ipynb": measured_02,
     "04_gain_tuning.ipynb": measured_04,
     "06_robustness.ipynb": measured_06,
+    "09_networks.ipynb": measured_09,
 }
 
 
@@ -182,6 +201,42 @@ def _b_range(m, q):
     return [(q[0], v) for v in m["b"]["before"]] + [(q[1], m["b"]["low"]), (q[2], m["b"]["high"])]
 
 
+def _sampling_limit(m, q):
+    low, high = float(q[0]), float(q[1])
+    stable = [h for (law, kind, h), r in m.items() if kind == "h" and np.isfinite(r["final"])]
+    unstable = [h for (law, kind, h), r in m.items() if kind == "h" and not np.isfinite(r["final"])]
+    ok = low in stable and high in unstable and max(stable) < min(unstable)
+    return [(ok, f"stable periods {sorted(set(stable))}, diverged {sorted(set(unstable))}")]
+
+
+def _sampled_settling(m, q):
+    im = m["internal model", "h", float(q[0])]
+    same = abs(im["settle"] - m["internal model", "continuous", 0.0]["settle"]) <= 0.5
+    return [(q[1], im["messages"]), (same, f"settling {im['settle']} against continuous")]
+
+
+def _gradient_play_floor(m, q):
+    finals = [r["final"] for (law, kind, _), r in m.items() if law == "gradient play"
+              and kind in ("eps", "h", "continuous") and np.isfinite(r["final"])]
+    return [(q[0], min(finals)), (q[1], max(finals))]
+
+
+def _failures(m, q):
+    up_a, up_b = float(q[0]) / 100, float(q[1]) / 100
+    a, b = m["internal model", "up", up_a], m["internal model", "up", up_b]
+    ok = np.isfinite(a["settle"]) and not np.isfinite(b["settle"])
+    return [(ok, f"settling {a['settle']} at {up_a}, {b['settle']} at {up_b}")]
+
+
+def _threshold_to_settle(m, q):
+    settles = [e for (law, kind, e), r in m.items()
+               if law == "internal model" and kind == "eps" and np.isfinite(r["settle"])]
+    never = [e for (law, kind, e), r in m.items()
+             if law == "internal model" and kind == "eps" and not np.isfinite(r["settle"])]
+    ok = bool(settles) and max(settles) < float(q[0]) < min(never)
+    return [(ok, f"settles at thresholds {settles}, not at {never}")]
+
+
 QUOTES = {
     "02_sensor_network.ipynb": [
         ("markdown", rf"an NE error of \$\\sqrt 5 / 4 \\approx ({NUM})\$",
@@ -192,6 +247,18 @@ QUOTES = {
                      rf"\*\*({NUM}) %\*\* for the OSNR game", _tuning),
         ("markdown", r"with no failed solves and no skipped steps", _clean_runs),
         ("markdown", rf"prediction gains \$b_i\$ \(from ({NUM}) to ({NUM}) to ({NUM})\)", _b_range),
+    ],
+    "09_networks.ipynb": [
+        ("README.md", rf"sampling diverges beyond a period between ({NUM}) and ({NUM})",
+         _sampling_limit),
+        ("markdown", rf"down to a period somewhere between ({NUM}) and ({NUM})", _sampling_limit),
+        ("markdown", rf"Sampling every ({NUM}) \(({NUM}) messages per agent\) settles as fast",
+         _sampled_settling),
+        ("markdown", rf"its error at \$T\$ stays between ({NUM}) and ({NUM})", _gradient_play_floor),
+        ("markdown", rf"a link up ({NUM}) % of the time costs nothing visible; at ({NUM}) %",
+         _failures),
+        ("markdown", rf"the internal model needs \$\\varepsilon \\lesssim ({NUM})\$",
+         _threshold_to_settle),
     ],
     "06_robustness.ipynb": [
         ("README.md", rf"gradient noise σ = ({NUM}): RMS NE error ({NUM}) ± ({NUM}) with the "
