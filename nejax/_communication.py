@@ -49,6 +49,7 @@ from ._solution import (
     OUTCOME_SOLVER,
     OUTCOME_SUCCESSFUL,
     results_from_code,
+    solution_from_states,
     solution_to_plain,
 )
 
@@ -243,7 +244,6 @@ def communicating_solve(
 ):
     """`(solution fields, messages (N,), broadcast times (N, capacity))` of `simulate`
     with held broadcasts."""
-    from ._simulate import solution_from_states  # the simulate module imports this one
 
     announce_compilation()
     if relative:

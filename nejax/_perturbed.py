@@ -72,7 +72,15 @@ from ._custom_types import Array
 from ._mismatch import model_plant, plant_initial_state, PlantDisturbance, resolve_plant
 from ._noise import check_noise, diffusion_matrix, Noise, noise_size, top_injection
 from ._program import program
-from ._solution import outcome_code, solution_to_plain
+from ._solution import outcome_code, solution_from_states, solution_to_plain
+from ._trajectory import (
+    _consensus_vector,
+    _final_actions,
+    _lambda2,
+    _ne_error,
+    loop_for,
+    x_star_for,
+)
 
 
 STEP_SAFETY = 0.2
@@ -358,7 +366,6 @@ def simulate_solve(
     `"dt"`, NaN when adaptive) and whether the costs are finite at the initial
     actions."""
     from ._progress import announce_compilation
-    from ._simulate import solution_from_states  # the package's one Solution builder
 
     announce_compilation("the perturbed closed loop")
     y0, pert, w_plant = start
@@ -416,15 +423,6 @@ def montecarlo_batch(problem, batch):
     `outcome`, `lambda2`) for a perturbed problem: `jax.vmap` over the trajectories,
     each its own Brownian key, step and status; `w` is the plant exosystem's initial
     state (the model's without `plant_disturbance`)."""
-    from ._strategies import (
-        _consensus_vector,
-        _final_actions,
-        _lambda2,
-        _ne_error,
-        loop_for,
-        x_star_for,
-    )
-
     pert = problem.perturbation
     idx, w = batch
     ts = problem.ts

@@ -28,7 +28,13 @@ from ._network import GraphSchedule, LinkFailures, resolve_network
 from ._noise import Noise
 from ._program import program
 from ._progress import announce_compilation, compile_in_background, Stopwatch
-from ._solution import outcome_code, Solution, solution_from_plain, solution_to_plain
+from ._solution import (
+    outcome_code,
+    Solution,
+    solution_from_plain,
+    solution_from_states,
+    solution_to_plain,
+)
 from ._validate import is_traced
 
 
@@ -383,43 +389,3 @@ def _solve(
         outcome=outcome,
     )
     return solution_to_plain(solution), x0_ok
-
-
-def solution_from_states(
-    loop: ClosedLoop, ts, ys: LoopState, x_star, result, stats, *, outcome=None
-) -> Solution:
-    """Package saved `LoopState`s (leading time axis) as a `Solution`."""
-    game = loop.game
-    n_agents = game.num_agents
-
-    def profile(padded):
-        return game.to_profile(game.padded_to_flat(padded))
-
-    def per_time(y: LoopState):
-        derivs = jnp.moveaxis(y.derivatives, 1, 0)
-        est = None
-        if y.estimates is not None:
-            est = loop.stacked_predictions(y).reshape((n_agents,) + game.profile_shape)
-        x = profile(y.actions)
-        return dict(
-            actions=x,
-            derivatives=jax.vmap(profile)(derivs),
-            predictions=profile(loop.predictions(y)),
-            estimates=est,
-            disturbance=profile(loop.disturbance(y)),
-            disturbance_estimate=profile(loop.disturbance_estimate(y)),
-            ne_error=jnp.linalg.norm(game.to_flat(x - x_star)),
-            consensus_error=loop.consensus_error(y),
-        )
-
-    out = jax.vmap(per_time)(ys)
-    return Solution(
-        ts=ts,
-        observer=ys.observer,
-        exosystem=ys.exosystem,
-        x_star=x_star,
-        result=result,
-        stats=stats,
-        outcome=outcome,
-        **out,
-    )

@@ -1,7 +1,7 @@
 """The result of a simulation."""
 
 import dataclasses
-from typing import Any, Optional
+from typing import Any, Optional, TYPE_CHECKING
 
 import diffrax
 import equinox as eqx
@@ -10,6 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._custom_types import Array, Float
+
+
+if TYPE_CHECKING:
+    from ._closed_loop import ClosedLoop, LoopState
 
 
 STATUS_NAMES = {
@@ -168,3 +172,43 @@ def solution_to_plain(solution: Solution) -> dict:
 def solution_from_plain(fields: dict) -> Solution:
     """The inverse of `solution_to_plain`."""
     return Solution(**dict(fields, result=results_from_code(fields["result"])))
+
+
+def solution_from_states(
+    loop: "ClosedLoop", ts, ys: "LoopState", x_star, result, stats, *, outcome=None
+) -> Solution:
+    """Package saved `LoopState`s (leading time axis) as a `Solution`."""
+    game = loop.game
+    n_agents = game.num_agents
+
+    def profile(padded):
+        return game.to_profile(game.padded_to_flat(padded))
+
+    def per_time(y: "LoopState"):
+        derivs = jnp.moveaxis(y.derivatives, 1, 0)
+        est = None
+        if y.estimates is not None:
+            est = loop.stacked_predictions(y).reshape((n_agents,) + game.profile_shape)
+        x = profile(y.actions)
+        return dict(
+            actions=x,
+            derivatives=jax.vmap(profile)(derivs),
+            predictions=profile(loop.predictions(y)),
+            estimates=est,
+            disturbance=profile(loop.disturbance(y)),
+            disturbance_estimate=profile(loop.disturbance_estimate(y)),
+            ne_error=jnp.linalg.norm(game.to_flat(x - x_star)),
+            consensus_error=loop.consensus_error(y),
+        )
+
+    out = jax.vmap(per_time)(ys)
+    return Solution(
+        ts=ts,
+        observer=ys.observer,
+        exosystem=ys.exosystem,
+        x_star=x_star,
+        result=result,
+        stats=stats,
+        outcome=outcome,
+        **out,
+    )

@@ -1,8 +1,6 @@
 """The three ways `montecarlo` integrates a chunk of trajectories (`linear`, `vmap`,
 `batched`), as one compiled function of the problem and the chunk."""
 
-from typing import Any, Optional
-
 import diffrax
 import equinox as eqx
 import jax
@@ -10,19 +8,16 @@ from jax.flatten_util import ravel_pytree
 import jax.numpy as jnp
 import numpy as np
 
-from ._agent import Agents
 from ._closed_loop import (
     ClosedLoop,
     diverged,
     left_domain,
-    LoopState,
     state_scale,
     stop_conditions,
 )
 from ._custom_types import Array
 from ._exact import is_quadratic
 from ._game import cost_values, Game
-from ._graph import algebraic_connectivity, Graph
 from ._linear import (
     affine_parts,
     augmented_matrix,
@@ -39,123 +34,22 @@ from ._solution import (
     OUTCOME_LEFT_DOMAIN,
     OUTCOME_SUCCESSFUL,
 )
+from ._trajectory import (  # noqa: F401  (re-exported: the strategies' vocabulary)
+    _consensus_vector,
+    _final_actions,
+    _lambda2,
+    _ne_error,
+    _with_w,
+    game_for,
+    graph_for,
+    loop_for,
+    Problem,
+    x_star_for,
+)
 
 
 SUCCESS = int(diffrax.RESULTS.successful._value)
 METHODS = ("auto", "linear", "vmap", "batched")
-
-
-# The problem as one pytree: arrays are traced, everything else is static.
-
-
-class Problem(eqx.Module):
-    """Everything one chunk's computation depends on. Trajectory `i` runs on graph
-    `i % G` (stacked graphs) or a random graph drawn from `fold_in(graph_key, i)`,
-    and with game parameters `param_batch[i % P]` (when given) and their Nash
-    equilibrium `x_stars[i % P]`."""
-
-    game: Game
-    agents: Agents
-    graph: Optional[Graph]
-    graph_mode: str = eqx.field(static=True)  # none | fixed | stacked | random | schedule | failures
-    edge_probability: Array
-    graph_key: Optional[Array]
-    param_batch: Any  # None, or the game's params with a leading axis P
-    template: LoopState  # the initial state with w(0) = 0
-    x_stars: Array  # (P, n), flat; P = 1 without a parameter batch
-    ts: Array
-    tol: Array
-    method: str = eqx.field(static=True)
-    solver: diffrax.AbstractSolver
-    rtol: Array
-    atol: Array
-    max_steps: int = eqx.field(static=True)
-    num_devices: int = eqx.field(static=True)
-    divergence_bound: Optional[Array]
-    check_domain: bool = eqx.field(static=True, default=True)
-    # Noise and disturbance-model mismatch (`nejax._perturbed.Perturbation`), or None.
-    perturbation: Any = None
-    # The fixed step of the ODE path (`diffrax.ConstantStepSize`), or None: adaptive.
-    dt: Optional[Array] = None
-    # Link failures: the switches per link a history holds.
-    failure_capacity: int = eqx.field(static=True, default=0)
-    # Sampled or event-triggered communication (`nejax._communication`), or None.
-    communication: Any = None
-    message_capacity: int = eqx.field(static=True, default=0)
-    event_triggered: bool = eqx.field(static=True, default=False)
-
-    @property
-    def varying(self) -> bool:
-        """Whether the closed loop differs between trajectories (graphs or params)."""
-        return (
-            self.graph_mode in ("stacked", "random", "failures")
-            or self.param_batch is not None
-        )
-
-
-
-def graph_for(problem: Problem, idx) -> Optional[Graph]:
-    """Trajectory `idx`'s graph, inside the trace."""
-    mode = problem.graph_mode
-    if mode == "none":
-        return None
-    if mode in ("fixed", "schedule"):
-        return problem.graph
-    if mode == "failures":
-        key = jax.random.fold_in(problem.graph_key, idx)
-        return problem.graph.history(key, problem.ts[-1], problem.failure_capacity)
-    if mode == "stacked":
-        count = problem.graph.adjacency.shape[0]
-        return jax.tree_util.tree_map(lambda a: a[idx % count], problem.graph)
-    key = jax.random.fold_in(problem.graph_key[:2], idx)
-    return Graph.random(
-        problem.game.num_agents, key=key, edge_probability=problem.edge_probability
-    )
-
-
-def game_for(problem: Problem, idx) -> Game:
-    """Trajectory `idx`'s game (its parameters), inside the trace."""
-    if problem.param_batch is None:
-        return problem.game
-    count = problem.x_stars.shape[0]
-    params = jax.tree_util.tree_map(lambda a: a[idx % count], problem.param_batch)
-    return eqx.tree_at(lambda g: g.params, problem.game, params)
-
-
-def x_star_for(problem: Problem, idx) -> Array:
-    """Trajectory `idx`'s Nash equilibrium (flat)."""
-    return problem.x_stars[idx % problem.x_stars.shape[0]]
-
-
-def loop_for(problem: Problem, idx) -> ClosedLoop:
-    return ClosedLoop(game_for(problem, idx), problem.agents, graph_for(problem, idx))
-
-
-def _lambda2(problem: Problem, loop: ClosedLoop) -> Array:
-    if loop.graph is None:
-        return jnp.asarray(jnp.nan, problem.ts.dtype)
-    return algebraic_connectivity(loop.graph)
-
-
-def _with_w(template: LoopState, w: Array) -> LoopState:
-    return eqx.tree_at(lambda s: s.exosystem, template, w)
-
-
-def _ne_error(loop: ClosedLoop, y: LoopState, x_star: Array) -> Array:
-    x = loop.game.padded_to_flat(y.actions)
-    return jnp.linalg.norm(x - x_star)
-
-
-def _final_actions(loop: ClosedLoop, y: LoopState) -> Array:
-    return loop.game.to_profile(loop.game.padded_to_flat(y.actions))
-
-
-def _consensus_vector(loop: ClosedLoop, y: LoopState) -> Array:
-    """The vector whose norm is `ClosedLoop.consensus_error` (linear in the state)."""
-    if y.estimates is None:
-        return jnp.zeros((1,), y.actions.dtype)
-    pred = loop.game.padded_to_flat(loop.predictions(y))
-    return (loop.stacked_predictions(y) - pred[None, :]).reshape(-1)
 
 
 # ----------------------------------------------------------------------------------
