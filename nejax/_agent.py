@@ -16,6 +16,7 @@ from ._law import (
     AbstractLaw,
     Context,
     Measured,
+    order_masks,
     plant_from_arrays,
     PlantState,
     Received,
@@ -269,10 +270,7 @@ class Agents(AbstractLaw):
 
     def exosystem(self, i: int) -> Optional[Exosystem]:
         """Agent `i`'s exosystem, unpadded (`None` without disturbance)."""
-        if self.disturbance_dims[i] == 0:
-            return None
-        q, n = self.exosystem_sizes[i], self.disturbance_dims[i]
-        return Exosystem(self.S[i, :q, :q], self.D[i, :n, :q])
+        return self.plant.exosystem(i)
 
     @property
     def plant(self):
@@ -289,12 +287,7 @@ class Agents(AbstractLaw):
 
     def _chain_terms(self, plant: PlantState):
         """`(prediction, sigma, top state, divisor)` of every agent."""
-        orders = np.asarray(self.orders)
-        r = self.max_order
-        k = np.arange(r)
-        pred_mask = k[None, :] < orders[:, None]
-        sigma_mask = (k[None, :] >= 1) & (k[None, :] < orders[:, None])
-        top_sel = (k[None, :] == (orders[:, None] - 1)).astype(float)
+        pred_mask, sigma_mask, top_sel = order_masks(self.orders, self.max_order)
         z = plant.chain
         c = jnp.concatenate(
             [jnp.ones(self.coefficients.shape[:1] + (1,), self.coefficients.dtype), self.coefficients],

@@ -20,7 +20,15 @@ from ._game import (
     stacked_cost_values,
 )
 from ._graph import apply_laplacian, Graph, is_connected, with_canonical_edges
-from ._law import AbstractLaw, Context, Measured, Plant, PlantState, Received
+from ._law import (
+    AbstractLaw,
+    Context,
+    Measured,
+    order_masks,
+    Plant,
+    PlantState,
+    Received,
+)
 from ._network import GraphSchedule, LinkFailures, TimeVarying, union_adjacency
 from ._program import program
 from ._validate import to_device
@@ -166,10 +174,7 @@ class ClosedLoop(eqx.Module):
         plant = self.plant
         orders = np.asarray(plant.orders)
         r = plant.max_order
-        k = np.arange(r)
-        pred_mask = k[None, :] < orders[:, None]
-        sigma_mask = (k[None, :] >= 1) & (k[None, :] < orders[:, None])
-        top = (k[None, :] == (orders[:, None] - 1)).astype(float)
+        pred_mask, sigma_mask, top = order_masks(orders, r)
         chain = np.zeros((len(orders), r, r))
         for i, ri in enumerate(orders):
             for j in range(ri - 1):
@@ -178,11 +183,7 @@ class ClosedLoop(eqx.Module):
 
     def own_block_mask(self) -> np.ndarray:
         """`(N, n)` boolean: entry `(i, j)` is in agent `i`'s own block."""
-        game = self.game
-        mask = np.zeros((game.num_agents, game.num_actions), dtype=bool)
-        for i, (o, s) in enumerate(zip(game.offsets, game.action_sizes)):
-            mask[i, o : o + s] = True
-        return mask
+        return self.context.own_block_mask()
 
     def predictions(self, state: LoopState) -> Float[Array, "agents m"]:
         """$\\gamma_i = x_i + \\sum_k c_k v_i^k$ (the actions for another law)."""

@@ -154,6 +154,18 @@ def plant_from_arrays(orders, disturbance_dims, exosystem_sizes, S, D) -> Plant:
     return plant
 
 
+def order_masks(orders, max_order: int):
+    """`(prediction, sigma, top)` masks over the integrator chain, `(N, r)` numpy: state
+    $k$ enters agent $i$'s prediction when $k < r_i$, its $\\sigma_i$ when
+    $1 \\le k < r_i$, and is its top state when $k = r_i - 1$."""
+    orders = np.asarray(orders)
+    k = np.arange(max_order)
+    prediction = k[None, :] < orders[:, None]
+    sigma = (k[None, :] >= 1) & (k[None, :] < orders[:, None])
+    top = (k[None, :] == (orders[:, None] - 1)).astype(float)
+    return prediction, sigma, top
+
+
 class PlantState(NamedTuple):
     """What agent $i$ measures of its own body, every agent stacked on the first axis
     (zero-padded to the largest action size $m$ and order $r$):

@@ -289,7 +289,7 @@ def solve(
             dt = first
         else:
             tol = dt / 2.0  # diffrax's advice for a fixed step
-            controller = _fixed(jump_ts)
+            controller = diffrax.ConstantStepSize()  # `perturbation` refuses it with switches
         brownian = diffrax.VirtualBrownianTree(
             t0, t1, tol=tol, shape=(k,), key=key, levy_area=levy_area(solver)
         )
@@ -301,7 +301,7 @@ def solve(
         controller = (
             diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=jump_ts)
             if pert.adaptive
-            else _fixed(jump_ts)
+            else diffrax.ConstantStepSize()
         )
     subs = [diffrax.SubSaveAt(ts=ts, fn=lambda t, y, a: saveat_fn(t, unravel(y)))]
     if save_final:
@@ -333,11 +333,6 @@ def solve(
     if save_final:
         final = unravel(sol.ys[1][-1])
     return sol, sol.ys[0], final, step_dt
-
-
-def _fixed(jump_ts):
-    """The fixed step (refused, on the host, with a switching graph)."""
-    return diffrax.ConstantStepSize()
 
 
 @program("nejax.simulate.perturbed")

@@ -271,14 +271,7 @@ def simulate(
         solution = solution_from_plain(fields)
         if progress:
             jax.block_until_ready(solution)
-    if throw and not traced and not bool(solution.succeeded):
-        raise RuntimeError(
-            f"simulate: the solve failed ({solution.status}); raise `max_steps`, loosen "
-            "`rtol`/`atol`, or pass `throw=False` to get the `Solution` with its status."
-        )
-    if progress and not watch.announced:
-        watch.say(f"ran in {watch.run_s:.2f} s (compiled already)")
-    return solution
+    return _finished(solution, watch, throw=throw and not traced, progress=progress)
 
 
 def _simulate_communicating(
@@ -301,7 +294,13 @@ def _simulate_communicating(
         )
         if progress:
             jax.block_until_ready(solution)
-    if throw and not traced and not bool(solution.succeeded):
+    return _finished(solution, watch, throw=throw and not traced, progress=progress)
+
+
+def _finished(solution: Solution, watch: Stopwatch, *, throw: bool, progress: bool):
+    """`solution`, or the error for a failed solve when `throw`; says when the run
+    compiled nothing."""
+    if throw and not bool(solution.succeeded):
         raise RuntimeError(
             f"simulate: the solve failed ({solution.status}); raise `max_steps`, loosen "
             "`rtol`/`atol`, or pass `throw=False` to get the `Solution` with its status."
