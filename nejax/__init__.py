@@ -64,6 +64,7 @@ _EXPORTS = {
     "_montecarlo_result": ("MonteCarloResult", "MonteCarloSummary"),
     "_network": ("GraphSchedule", "LinkFailures"),
     "_noise": ("Noise",),
+    "_options": ("InitialConditions",),
     "_noise_statistics": ("NoiseStatistics",),
     "_plot": ("plot_graph", "plot_osnr", "plot_sensor"),
     "_sets": ("Ball", "Box", "RandomGraphs"),
