@@ -83,7 +83,7 @@ class _Structure(NamedTuple):
     raw_exosystem: np.ndarray
 
 
-def _raw_index(template: LoopState) -> tuple[LoopState, int]:
+def raw_index(template: LoopState) -> tuple[LoopState, int]:
     """Each entry's position in `ravel_pytree(template)` (leaves in order, each
     flattened row-major), from the shapes only: works on traced templates."""
     leaves, treedef = jax.tree_util.tree_flatten(template)
@@ -97,7 +97,7 @@ def _raw_index(template: LoopState) -> tuple[LoopState, int]:
 
 def _structure(loop: ClosedLoop, template: LoopState) -> _Structure:
     co = coordinates(loop)
-    index, size = _raw_index(template)
+    index, size = raw_index(template)
     sizes = co.sizes()
     rows = [index.actions[co.actions], index.derivatives[co.derivatives]]
     if co.estimates is not None:

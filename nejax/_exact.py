@@ -34,7 +34,7 @@ equilibrium is exact too: the root of the affine pseudo-gradient, by a linear so
 """
 
 import dataclasses
-from typing import Optional, Union
+from typing import Any, Optional, Union
 
 import equinox as eqx
 import jax
@@ -43,8 +43,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _validate as check
+from ._affine_loop import (
+    affine_model,
+    AffineStructure,
+    affine_structure,
+    relevant_state,
+    require_affine_law,
+    steady_state,
+)
 from ._agent import Agents, structural_internal_model
-from ._closed_loop import ClosedLoop
+from ._closed_loop import ClosedLoop, require_finite_field
 from ._custom_types import Array, ArrayLike, Float, Int, RealScalarLike
 from ._error_coordinates import coordinates, traced_change_of_coordinates
 from ._game import Game, own_gradients
@@ -65,6 +73,7 @@ CONVERGED = 0
 NOT_HURWITZ = 1
 NOT_REJECTED = 2
 NOT_FINITE = 3
+NOT_AT_NASH = 4
 STATUS_REASONS = {
     CONVERGED: "converged: the error dynamics are Hurwitz and the loss is finite.",
     NOT_HURWITZ: (
@@ -82,6 +91,11 @@ STATUS_REASONS = {
     NOT_FINITE: (
         "the closed-loop matrix or the initial error holds NaN or inf (check the "
         "gains and the initial conditions), so the loss is reported as infinite."
+    ),
+    NOT_AT_NASH: (
+        "the closed loop settles, but not at the Nash equilibrium: the law's "
+        "equilibrium has x != x*, so the NE error does not decay and the loss is "
+        "infinite; check the law's `equilibrium` and right-hand side."
     ),
 }
 """`QuadraticLoss.status` codes and what they mean."""
@@ -309,6 +323,7 @@ def exact_loss(
     v0: Optional[ArrayLike] = None,
     xi0: Union[None, str, ArrayLike] = None,
     estimates0: Optional[ArrayLike] = None,
+    law0: Any = None,
 ) -> QuadraticLoss:
     """The exact loss of a quadratic game's closed loop as a quadratic form in $w(0)$.
 
@@ -321,7 +336,12 @@ def exact_loss(
     - `game`: a quadratic `Game` (checked: a `ValueError` otherwise, pointing to the
       simulated losses).
     - `agents`, `graph`: the closed loop, as for `nejax.simulate` (`graph=None`:
-      full information).
+      full information). `agents` is the paper's law (`nejax.Agents`) or any other
+      `nejax.AbstractLaw` whose closed loop on this game is affine and time-invariant
+      (checked at random states and times; a `ValueError` that names the law
+      otherwise): that one is solved through its regulator equations
+      (`nejax._affine_loop`), and a law that does not reject the disturbance or
+      settles away from $x^*$ gets the status that says so.
     - `loss`: `"ise"`, $\\int \\|x(t) - x^*\\|^2 dt$, or `"itse"`,
       $\\int t\\,\\|x(t) - x^*\\|^2 dt$.
     - `t1`: the horizon $[0, t_1]$; `None` (default) for $[0, \\infty)$.
@@ -330,6 +350,7 @@ def exact_loss(
     - `xi0`: the observer's initial state: `None` (zero, as `simulate`), an array of
       shape `(N, q)`, or `"zero_estimate"` for $\\xi_i(0) = -K_i v_i^{r-1}(0)$ (a zero
       initial disturbance estimate, as the scenarios start; then $\\rho(0) = w(0)$).
+    - `law0`: the initial state of a law other than the paper's (as for `simulate`).
 
     **Returns:** a `QuadraticLoss`; call it on $w(0)$ or take its `expectation` over a
     `Box` / `Ball`. Its `status` says whether the loop converges: the loss is `inf`
@@ -342,29 +363,52 @@ def exact_loss(
     """
     if not isinstance(agents, AbstractLaw):
         raise TypeError(
-            f"`agents` must be a `nejax.Agents`, got {type(agents).__name__}."
+            "`agents` must be a `nejax.Agents` or another `nejax.AbstractLaw`, got "
+            f"{type(agents).__name__}."
         )
-    require_paper_law(agents, "`exact_loss`")
     refuse_time_varying(graph, "`exact_loss`")
     loss = _loss_name(loss)
     horizon = _horizon(t1)
     # The structure (game, agents, graph: sizes, connectivity) on the host, before the
     # quadratic check compiles anything.
-    ClosedLoop(game, agents, graph)
+    loop = ClosedLoop(game, agents, graph)
     require_quadratic(game)
+    itse = jnp.asarray(loss == "itse")
+    if not isinstance(agents, Agents):
+        start = law_initial_state(loop, x0, v0, xi0, estimates0, law0)
+        quad = law_exact_loss(loop, start, horizon, itse, "`exact_loss`")
+        return dataclasses.replace(quad, loss=loss)
+    if law0 is not None:
+        raise ValueError(
+            "`law0` is the initial state of a law other than `nejax.Agents`; the "
+            "paper's law starts from `xi0` and `estimates0`."
+        )
     initial = initial_conditions(
         game, agents, graph is not None, x0, v0, xi0, estimates0
     )
     # Shapes are checked while tracing, before anything compiles.
     quad = _exact_loss(
-        game,
-        structural_internal_model(agents),
-        graph,
-        initial,
-        horizon,
-        jnp.asarray(loss == "itse"),
+        game, structural_internal_model(agents), graph, initial, horizon, itse
     )
     return dataclasses.replace(quad, loss=loss)
+
+
+def law_initial_state(loop: ClosedLoop, x0, v0, xi0, estimates0, law0):
+    """The `LoopState` a law other than `nejax.Agents` starts from (its `w` is zero:
+    exact losses are forms in $w(0)$)."""
+    if xi0 is not None or estimates0 is not None:
+        raise ValueError(
+            f"`xi0` and `estimates0` are the paper's law's initial states; "
+            f"`{type(loop.agents).__name__}` starts from `law0` (its "
+            "`nejax.AbstractLaw.init` reads it)."
+        )
+    start = loop.initial_state(
+        None if x0 is None else _initial_array("x0", x0),
+        v0=None if v0 is None else _initial_array("v0", v0),
+        law0=law0,
+    )
+    require_finite_field(loop, start)
+    return start
 
 
 def initial_conditions(
@@ -407,6 +451,19 @@ def _exact_loss(game, agents, graph, initial, horizon, itse) -> QuadraticLoss:
     return quadratic_loss(game, agents, graph, loss=itse, t1=horizon, **initial)
 
 
+def affine_nash_equilibrium(game: Game) -> Array:
+    """The Nash equilibrium of a quadratic game, the root of its affine
+    pseudo-gradient by one linear solve (differentiable in the game's parameters)."""
+    n = game.num_actions
+
+    def flat_gradient(x):
+        stacked = jnp.broadcast_to(x, (game.num_agents, n))
+        return game.padded_to_flat(own_gradients(game, stacked))
+
+    J, F0 = affine_parts(flat_gradient, jnp.zeros(n, jnp.result_type(float)))
+    return game.to_profile(jnp.linalg.solve(J, -F0))
+
+
 def error_dynamics(loop: ClosedLoop):
     """The closed loop of a quadratic game in error coordinates, as JAX arrays.
 
@@ -417,16 +474,7 @@ def error_dynamics(loop: ClosedLoop):
     raw positions of $w$, `x_star` the Nash equilibrium and `y_star` the raw
     equilibrium state. Differentiable in the agents' gains.
     """
-    game = loop.game
-    dtype = jnp.result_type(float)
-    n = game.num_actions
-
-    def flat_gradient(x):
-        stacked = jnp.broadcast_to(x, (game.num_agents, n))
-        return game.padded_to_flat(own_gradients(game, stacked))
-
-    J, F0 = affine_parts(flat_gradient, jnp.zeros(n, dtype))
-    x_star = game.to_profile(jnp.linalg.solve(J, -F0))
+    x_star = affine_nash_equilibrium(loop.game)
     equilibrium = loop.equilibrium(x_star)
     f, y_star, _ = flat_vector_field(loop, equilibrium)
     A_raw, _ = affine_parts(f, jnp.zeros_like(y_star))
@@ -466,9 +514,7 @@ def quadratic_loss(
     else:  # a traced flag: True for the ITSE
         name, itse = "ise", jnp.asarray(loss)
     loop = ClosedLoop(game, agents, graph)
-    dtype = jnp.result_type(float)
     A, coupling, P, raw_w, x_star, y_star = error_dynamics(loop)
-    n_core = A.shape[0]
     n_x = coordinates(loop).sizes()["actions"]
     matrix_ok = jnp.all(jnp.isfinite(A)) & jnp.all(jnp.isfinite(coupling))
 
@@ -484,6 +530,23 @@ def quadratic_loss(
     e0 = P @ (y0 - y_star)
     E = P[:, raw_w]  # w(0) -> rho(0)
 
+    X, hurwitz, t1 = loss_gramian(A, n_x, t1, itse)
+    rejected = loop.agents.internal_model or not any(loop.agents.disturbance_dims)
+    shape = (game.num_agents, loop.agents.exosystem_size)
+    live = jnp.asarray(live_entries(loop.agents.exosystem_sizes, shape[1]))
+    return quadratic_form(
+        X, e0, E, matrix_ok=matrix_ok, hurwitz=hurwitz, rejected=rejected,
+        at_nash=True, shape=shape, live=live, x_star=x_star, t1=t1, name=name,
+    )
+
+
+def loss_gramian(A: Array, n_x: int, t1: Optional[Array], itse: Array):
+    """`(X, hurwitz, t1)`: the Gramian $X$ of the ISE or, where `itse`, the ITSE of
+    $\\dot e = A e$ with output the first `n_x` coordinates, on $[0, t_1]$ (`t1`
+    `None` or `inf`: $[0, \\infty)$), by Lyapunov equations (this module's table);
+    zero where $A$ is not Hurwitz."""
+    n_core = A.shape[0]
+    dtype = A.dtype
     C2 = jnp.diag((jnp.arange(n_core) < n_x).astype(dtype))
     X, hurwitz = solve_lyapunov(A, C2)
     # Past a loop that does not converge nothing below is used; a stand-in stable
@@ -504,31 +567,32 @@ def quadratic_loss(
         return solve_lyapunov(A, source)
 
     X, ok = jax.lax.cond(itse, time_weighted, lambda X: (X, jnp.asarray(True)), X)
-    hurwitz = hurwitz & ok
-    X = 0.5 * (X + X.T)
+    return 0.5 * (X + X.T), hurwitz & ok, t1
 
+
+def quadratic_form(
+    X, e0, E, *, matrix_ok, hurwitz, rejected, at_nash, shape, live, x_star, t1, name
+) -> QuadraticLoss:
+    """The `QuadraticLoss` $e(0)^\\top X e(0)$ with $e(0) = e_0 + E w(0)$, and its
+    status from the flags (`rejected`, `at_nash`: booleans, or traced scalars)."""
     # A NaN matrix (NaN gains, say) is NOT_FINITE; a finite one that is not Hurwitz
     # is NOT_HURWITZ (also when x* is not finite: a singular game makes A singular).
     start_ok = jnp.all(jnp.isfinite(e0))
     X = jnp.where(matrix_ok & start_ok & hurwitz, X, 0.0)
     e0 = jnp.where(start_ok, e0, 0.0)
-    rejected = loop.agents.internal_model or not any(loop.agents.disturbance_dims)
+    settled = jnp.where(
+        at_nash, jnp.where(rejected, CONVERGED, NOT_REJECTED), NOT_AT_NASH
+    )
     status = jnp.where(
         ~matrix_ok,
         NOT_FINITE,
-        jnp.where(
-            ~hurwitz,
-            NOT_HURWITZ,
-            jnp.where(~start_ok, NOT_FINITE, CONVERGED if rejected else NOT_REJECTED),
-        ),
+        jnp.where(~hurwitz, NOT_HURWITZ, jnp.where(~start_ok, NOT_FINITE, settled)),
     ).astype(jnp.int32)
     ok = status == CONVERGED
-    shape = (game.num_agents, loop.agents.exosystem_size)
     M = jnp.where(ok, E.T @ X @ E, 0.0).reshape(shape + shape)
     m = jnp.where(ok, E.T @ (X @ e0), 0.0).reshape(shape)
-    c = jnp.where(status == NOT_HURWITZ, jnp.inf, e0 @ X @ e0)
+    c = jnp.where((status == NOT_HURWITZ) | (status == NOT_AT_NASH), jnp.inf, e0 @ X @ e0)
     c = jnp.where(status == NOT_FINITE, jnp.inf, c)
-    live = jnp.asarray(live_entries(loop.agents.exosystem_sizes, shape[1]))
     return QuadraticLoss(
         M=0.5 * (M + jnp.einsum("iajb->jbia", M)),
         m=m,
@@ -538,4 +602,58 @@ def quadratic_loss(
         x_star=x_star,
         t1=t1,
         loss=name,
+    )
+
+
+# --------------------------------------------------------------------------------------
+# Any other law whose closed loop is affine (`nejax._affine_loop`).
+
+_REJECTION_RTOL = 1e-7
+
+
+def law_exact_loss(
+    loop: ClosedLoop, start, horizon: Array, itse: Array, what: str
+) -> QuadraticLoss:
+    """The exact loss of a law other than `nejax.Agents`, from its `LoopState` `start`
+    (its `w` is ignored: the form is in $w(0)$): host-side checks, then one compiled
+    program per structure."""
+    require_affine_law(loop, start, what)
+    structure = affine_structure(loop, start)
+    return _law_exact_loss(loop, start, structure, horizon, itse)
+
+
+@program("nejax.exact.law_exact_loss")
+def _law_exact_loss(loop, start, structure, horizon, itse) -> QuadraticLoss:
+    return affine_quadratic_loss(loop, start, structure, horizon, itse)
+
+
+def affine_quadratic_loss(
+    loop: ClosedLoop, start, structure: AffineStructure, t1, itse, name: str = "ise"
+) -> QuadraticLoss:
+    """`quadratic_loss` for any law whose closed loop is affine: the error
+    $\\varepsilon = z - z^* - \\Pi w$ of `nejax._affine_loop` starts at
+    $z(0) - z^* - \\Pi w(0)$, and the disturbance is rejected where $C\\Pi = 0$. Pure
+    JAX: `jit`, `vmap` and `grad` (through the law's parameters) work."""
+    game = loop.game
+    x_flat = game.to_flat(affine_nash_equilibrium(game))
+    A, A_w, S, c = affine_model(loop, start, structure)
+    matrix_ok = jnp.all(jnp.isfinite(A)) & jnp.all(jnp.isfinite(A_w)) & jnp.isfinite(
+        jnp.sum(c)
+    )
+    n_x = structure.num_actions
+    X, hurwitz, t1 = loss_gramian(A, n_x, t1, itse)
+    z_star, Pi = steady_state(A, A_w, S, c, hurwitz)
+    e0 = relevant_state(structure, start) - z_star
+    scale = 1.0 + jnp.max(jnp.abs(Pi), initial=0.0)
+    rejected = jnp.max(jnp.abs(Pi[:n_x]), initial=0.0) <= _REJECTION_RTOL * scale
+    at_nash = jnp.max(jnp.abs(z_star[:n_x] - x_flat), initial=0.0) <= (
+        _REJECTION_RTOL * (1.0 + jnp.max(jnp.abs(x_flat), initial=0.0))
+    )
+    plant = loop.plant
+    shape = (game.num_agents, plant.exosystem_size)
+    return quadratic_form(
+        X, e0, -Pi, matrix_ok=matrix_ok, hurwitz=hurwitz, rejected=rejected,
+        at_nash=at_nash, shape=shape,
+        live=jnp.asarray(live_entries(plant.exosystem_sizes, shape[1])),
+        x_star=game.to_profile(x_flat), t1=t1, name=name,
     )

@@ -81,6 +81,33 @@ def is_affine(
     return bool(np.max(np.abs(diff), initial=0.0) <= rtol * max(1.0, float(scale)))
 
 
+@program("nejax.time_difference")
+def _time_difference(loop: ClosedLoop, template: LoopState, draws: Array, times: Array):
+    f, y, unravel = flat_vector_field(loop, template)
+    z = y + (1.0 + jnp.max(jnp.abs(y))) * draws
+
+    def at(t):
+        return ravel_pytree(loop.vector_field(t, unravel(z)))[0]
+
+    values = jax.vmap(at)(times)
+    return values - values[:1], jnp.max(jnp.abs(values))
+
+
+def is_autonomous(
+    loop: ClosedLoop, template: LoopState, *, seed: int = 4321, rtol: float = 1e-9
+) -> bool:
+    """Whether the closed loop's vector field does not depend on time: `f(t, y)` at
+    a random state $y$ and four random times in $[0, 100]$ agree (to `rtol` times the
+    largest $|f|$). The paper's law passes; a law with dithers or schedules does not."""
+    size = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(template))
+    rng = np.random.default_rng(seed)
+    draws, times = rng.standard_normal(size), np.concatenate([[0.0], rng.uniform(0, 100, 3)])
+    diff, scale = jax.device_get(_time_difference(loop, template, draws, times))
+    if not (np.all(np.isfinite(diff)) and np.isfinite(scale)):
+        return False
+    return bool(np.max(np.abs(diff), initial=0.0) <= rtol * max(1.0, float(scale)))
+
+
 def propagate(
     A_aug: Float[Array, "d d"], dt: Array, num_times: int, M0: Float[Array, "d k"]
 ) -> Float[Array, "times d k"]:

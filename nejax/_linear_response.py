@@ -46,14 +46,45 @@ from ._agent import Agents, structural_internal_model
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, Float
 from ._error_coordinates import coordinates, traced_change_of_coordinates
-from ._exact import is_quadratic, require_paper_law
+from ._affine_loop import AffineStructure, affine_structure, require_time_invariant
+from ._exact import is_quadratic
 from ._game import equilibrium_or_given, Game
 from ._graph import Graph
-from ._linear import expm, flat_vector_field
+from ._linear import expm, flat_vector_field, is_affine
 from ._lyapunov import solve_lyapunov
 from ._network import refuse_time_varying
 from ._noise import check_noise, diffusion_matrix, Noise, top_injection
 from ._program import program
+
+
+def law_error_model(loop: ClosedLoop, x_star: Array, structure: AffineStructure):
+    """`error_model` for a law other than the paper's: the Jacobian at its equilibrium
+    in the relevant coordinates of `nejax._affine_loop` (the actions first), `P` the
+    selection of those coordinates."""
+    equilibrium = loop.equilibrium(x_star)
+    f, y_star, _ = flat_vector_field(loop, equilibrium)
+    rows = np.asarray(structure.relevant, int)
+    A = jax.jacfwd(f)(y_star)[np.ix_(rows, rows)]
+    P = jnp.eye(y_star.shape[0], dtype=y_star.dtype)[rows]
+    return A, P, structure.num_actions, equilibrium
+
+
+def _model(loop: ClosedLoop, x_star: Array, structure: Optional[AffineStructure]):
+    if structure is None:
+        return error_model(loop, x_star)
+    return law_error_model(loop, x_star, structure)
+
+
+def _law_structure(loop: ClosedLoop, x_flat, exact: bool, what: str):
+    """`(structure, exact)` for a law other than the paper's (`(None, exact)` for
+    `nejax.Agents`): its loop must not depend on time, and the response is exact only
+    if the loop is affine."""
+    if loop.paper_law:
+        return None, exact
+    equilibrium = loop.equilibrium(loop.game.to_profile(x_flat))
+    require_time_invariant(loop, equilibrium, what)
+    exact = exact and is_affine(loop, equilibrium)
+    return affine_structure(loop, equilibrium), exact
 
 
 def error_model(loop: ClosedLoop, x_star: Array):
@@ -169,7 +200,6 @@ def stationary_covariance(
     """
     refuse_time_varying(graph, "`stationary_covariance`")
     loop = ClosedLoop(game, agents, graph)
-    require_paper_law(agents, "`stationary_covariance`")
     if noise is None:
         raise TypeError(
             "`noise` is required: the covariance of the closed loop under which noise; "
@@ -177,7 +207,8 @@ def stationary_covariance(
         )
     check_noise(noise, loop)
     x_flat, exact = _equilibrium(game, x_star)
-    cov = _stationary_covariance(_structural(loop), noise, x_flat, exact)
+    structure, exact = _law_structure(loop, x_flat, exact, "`stationary_covariance`")
+    cov = _stationary_covariance(_structural(loop), noise, x_flat, exact, structure)
     refuse_unstable(cov.A, cov.stable, "stationary_covariance", "no stationary covariance")
     return cov
 
@@ -202,15 +233,17 @@ def refuse_unstable(A, stable, where: str, what: str) -> None:
 
 def _structural(loop: ClosedLoop) -> ClosedLoop:
     """`loop` with its `internal_model` flag as structure (the error coordinates'
-    layout depends on it)."""
+    layout depends on it); another law's loop as it is."""
+    if not loop.paper_law:
+        return loop
     agents = structural_internal_model(loop.agents)
     return eqx.tree_at(lambda lp: lp.agents, loop, agents)
 
 
 @program("nejax.linear_response.stationary_covariance")
-def _stationary_covariance(loop, noise, x_flat, exact):
+def _stationary_covariance(loop, noise, x_flat, exact, structure):
     x_star = loop.game.to_profile(x_flat)
-    A, P, n_x, equilibrium = error_model(loop, x_star)
+    A, P, n_x, equilibrium = _model(loop, x_star, structure)
     B = P @ diffusion_matrix(loop, noise, equilibrium)
     X, stable = solve_lyapunov(A.T, B @ B.T)
     X = jnp.where(stable, 0.5 * (X + X.T), jnp.nan)
@@ -294,7 +327,6 @@ def frequency_response(
     """
     refuse_time_varying(graph, "`frequency_response`")
     loop = ClosedLoop(game, agents, graph)
-    require_paper_law(agents, "`frequency_response`")
     if check.is_traced(omegas):
         w = jnp.asarray(omegas, jnp.result_type(float)).reshape(-1)
     else:
@@ -305,16 +337,17 @@ def frequency_response(
             raise ValueError(f"`omegas` must be >= 0 (angular frequencies), got {w}.")
         w = check.to_device(w, jnp.result_type(float))
     x_flat, exact = _equilibrium(game, x_star)
-    fr, A = _frequency_response(_structural(loop), w, x_flat, exact)
+    structure, exact = _law_structure(loop, x_flat, exact, "`frequency_response`")
+    fr, A = _frequency_response(_structural(loop), w, x_flat, exact, structure)
     refuse_unstable(A, fr.stable, "frequency_response", "no steady-state response")
     return fr
 
 
 @program("nejax.linear_response.frequency_response")
-def _frequency_response(loop, omegas, x_flat, exact):
+def _frequency_response(loop, omegas, x_flat, exact, structure):
     game = loop.game
     x_star = game.to_profile(x_flat)
-    A, P, n_x, equilibrium = error_model(loop, x_star)
+    A, P, n_x, equilibrium = _model(loop, x_star, structure)
 
     def column(a):
         padded = game.flat_to_padded(a)

@@ -361,13 +361,14 @@ def _loss_kind(game, agents, loss, objective: str, method: str) -> str:
     structural check."""
     exact_loss = isinstance(loss, str) and loss in EXACT_LOSSES
     if not isinstance(agents, Agents):
-        # The exact losses use the paper's law's error coordinates.
+        # The exact tuner differentiates the paper's law's loss in its gains.
         if method == "exact" or objective == "expected":
-            what = "`method='exact'`" if method == "exact" else "`objective='expected'`"
+            what = "`tune(method='exact')`" if method == "exact" else "`objective='expected'`"
             raise ValueError(
-                f"{what} needs the exact loss, which nejax computes for the paper's law "
-                f"(`nejax.Agents`), not for `{type(agents).__name__}`; use "
-                "`method='simulated'` with `objective='mean'` or `'worst'`."
+                f"{what} differentiates the exact loss of the paper's law "
+                f"(`nejax.Agents`) in its gains, not of `{type(agents).__name__}`; use "
+                "`method='simulated'` with `objective='mean'` or `'worst'` (an affine "
+                "law's exact loss itself is `nejax.exact_loss`)."
             )
         return "simulated"
     agents = agents.broadcast(game.num_agents)

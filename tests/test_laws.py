@@ -185,8 +185,8 @@ def test_law_errors_name_the_law_and_what_is_missing():
     with pytest.raises(ValueError, match="`Forgetful` declares no tunable parameters"):
         nx.tune(game, Forgetful(nx.Plant()), nx.Box(0.0, 1.0), steps=1, t1=1.0, key=jax.random.PRNGKey(0))
     law = nx.laws.InertialGradient(nx.Plant(), damping=1.0)
-    with pytest.raises(ValueError, match="`exact_loss` works in the error coordinates of the paper's law"):
-        nx.exact_loss(game, law)
+    with pytest.raises(ValueError, match="`tune\\(method='exact'\\)`"):
+        nx.tune(game, law, nx.Box(0.0, 1.0), steps=1, t1=1.0, key=jax.random.PRNGKey(0), method="exact")
     with pytest.raises(ValueError, match="InertialGradient is a full-information law"):
         nx.simulate(game, law, t1=1.0, graph=nx.Graph.path(2))
     es = _extremum_seeking(0.1)
