@@ -45,8 +45,8 @@ import numpy as np
 from . import _validate as check
 from ._affine_loop import (
     affine_model,
-    AffineStructure,
     affine_structure,
+    AffineStructure,
     relevant_state,
     require_affine_law,
     steady_state,

@@ -42,11 +42,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _validate as check
+from ._affine_loop import affine_structure, AffineStructure, require_time_invariant
 from ._agent import Agents, structural_internal_model
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, Float
 from ._error_coordinates import coordinates, traced_change_of_coordinates
-from ._affine_loop import AffineStructure, affine_structure, require_time_invariant
 from ._exact import is_quadratic
 from ._game import equilibrium_or_given, Game
 from ._graph import Graph
