@@ -241,7 +241,7 @@ def _structural(loop: ClosedLoop) -> ClosedLoop:
 
 
 @program("nejax.linear_response.stationary_covariance")
-def _stationary_covariance(loop, noise, x_flat, exact, structure):
+def _stationary_covariance(loop, noise, x_flat, exact, structure=None):
     x_star = loop.game.to_profile(x_flat)
     A, P, n_x, equilibrium = _model(loop, x_star, structure)
     B = P @ diffusion_matrix(loop, noise, equilibrium)
@@ -344,7 +344,7 @@ def frequency_response(
 
 
 @program("nejax.linear_response.frequency_response")
-def _frequency_response(loop, omegas, x_flat, exact, structure):
+def _frequency_response(loop, omegas, x_flat, exact, structure=None):
     game = loop.game
     x_star = game.to_profile(x_flat)
     A, P, n_x, equilibrium = _model(loop, x_star, structure)
