@@ -176,6 +176,14 @@ class Certificate(eqx.Module):
         return f"diverges {scope}: an eigenvalue has real part {a:.4g} > 0."
 
     def _rows(self) -> list[tuple[str, str]]:
+        return [
+            *self._constant_rows(),
+            *self._condition_rows(),
+            *(_agent_row(c) for c in self.agents),
+            *self._spectrum_rows(),
+        ]
+
+    def _constant_rows(self) -> list[tuple[str, str]]:
         kind = (
             "exact (affine pseudo-gradient)"
             if self.exact
@@ -188,57 +196,35 @@ class Certificate(eqx.Module):
             )
             + ", locally refined)"
         )
-        rows = [
+        return [
             ("constants", kind),
             ("mu (strong monotonicity of F)", f"{self.mu:.6g}"),
             ("theta (Lipschitz of F)", f"{self.theta:.6g}"),
             ("theta of extended F", f"{self.theta_extended:.6g}"),
         ]
+
+    def _condition_rows(self) -> list[tuple[str, str]]:
+        lambda2 = [("lambda2(L)", f"{self.lambda2:.6g}")] if self.partial_information else []
         if self.condition_holds is None:
-            if self.partial_information:
-                rows.append(("lambda2(L)", f"{self.lambda2:.6g}"))
-            rows.append(
+            return lambda2 + [
                 (
                     "paper's condition",
                     f"not applicable: it is the paper's law's, and the law is {self.law}",
                 )
-            )
-        elif self.partial_information:
-            rows += [
-                ("lambda2(L)", f"{self.lambda2:.6g}"),
+            ]
+        holds = "holds" if self.condition_holds else "fails"
+        if self.partial_information:
+            return lambda2 + [
                 (
                     "paper: mu (lambda2 - theta) > theta^2",
-                    f"{'holds' if self.condition_holds else 'fails'} (margin "
-                    f"{self.condition_margin:.6g}, theta = {self.condition_theta:.6g})",
+                    f"{holds} (margin {self.condition_margin:.6g}, theta = "
+                    f"{self.condition_theta:.6g})",
                 ),
             ]
-        else:
-            rows.append(
-                (
-                    "paper: mu > 0 (full information)",
-                    f"{'holds' if self.condition_holds else 'fails'}",
-                )
-            )
-        for c in self.agents:
-            pred = (
-                "none (order 1)"
-                if c.order == 1
-                else f"{'Hurwitz' if c.prediction_hurwitz else 'NOT Hurwitz'} "
-                f"(roots {_fmt_arr(c.prediction_roots)})"
-            )
-            if c.has_disturbance:
-                obs = (
-                    f"(S, D) {'observable' if c.observable else 'NOT observable'}, "
-                    f"S {'marginally stable' if c.marginally_stable else 'NOT marginally stable'}, "
-                    f"sigma(S - K D) = {_fmt_arr(c.observer_poles)}, slowest "
-                    f"{c.slowest_pole:.4g}"
-                )
-            else:
-                obs = "no disturbance"
-            rows.append(
-                (f"agent {c.agent} (order {c.order})", f"{obs}; prediction {pred}")
-            )
-        rows += [
+        return [("paper: mu > 0 (full information)", holds)]
+
+    def _spectrum_rows(self) -> list[tuple[str, str]]:
+        return [
             (
                 "closed-loop spectrum",
                 f"{len(self.spectrum)} modes, abscissa {self.abscissa:.6g}; slowest "
@@ -250,7 +236,6 @@ class Certificate(eqx.Module):
             ),
             ("verdict", self.verdict),
         ]
-        return rows
 
     def __str__(self) -> str:
         rows = self._rows()
@@ -266,6 +251,26 @@ class Certificate(eqx.Module):
         lines = ["**nejax certificate**", "", "| check | value |", "|---|---|"]
         lines += [f"| {k} | {v.replace('|', '/')} |" for k, v in self._rows()]
         return "\n".join(lines)
+
+
+def _agent_row(c: AgentCheck) -> tuple[str, str]:
+    """One agent's observer and prediction checks, as a report row."""
+    pred = (
+        "none (order 1)"
+        if c.order == 1
+        else f"{'Hurwitz' if c.prediction_hurwitz else 'NOT Hurwitz'} "
+        f"(roots {_fmt_arr(c.prediction_roots)})"
+    )
+    if c.has_disturbance:
+        obs = (
+            f"(S, D) {'observable' if c.observable else 'NOT observable'}, "
+            f"S {'marginally stable' if c.marginally_stable else 'NOT marginally stable'}, "
+            f"sigma(S - K D) = {_fmt_arr(c.observer_poles)}, slowest "
+            f"{c.slowest_pole:.4g}"
+        )
+    else:
+        obs = "no disturbance"
+    return (f"agent {c.agent} (order {c.order})", f"{obs}; prediction {pred}")
 
 
 def _fmt_arr(a) -> str:
@@ -553,6 +558,26 @@ def certify(
     num_samples = check.integer("num_samples", num_samples, minimum=1)
     # `jax.random.PRNGKey(0)`'s data, without a compiled call to make it.
     key = np.zeros(2, np.uint32) if key is None else check.prng_key("key", key)
+    _refuse_time_dependent(loop)
+    x_star = equilibrium_or_given(game, x_star, jnp.result_type(float))
+    constants = _theory_constants(game, x_star, region, num_samples, key)
+    evidence = _law_evidence(loop, x_star, constants)
+    spectrum = evidence["spectrum"]
+    abscissa = float(np.max(spectrum.real)) if spectrum.size else -np.inf
+    return Certificate(
+        **constants,
+        lambda2=_lambda2(loop),
+        **evidence,
+        abscissa=abscissa,
+        stable=bool(abscissa < -_MARGINAL_TOL),
+        global_verdict=constants["exact"],
+        x_star=np.asarray(x_star),
+        partial_information=loop.partial_information,
+        law=type(loop.agents).__name__,
+    )
+
+
+def _refuse_time_dependent(loop: ClosedLoop) -> None:
     if not loop.agents.autonomous:
         raise ValueError(
             f"`certify` linearises the closed loop at its equilibrium, but "
@@ -560,37 +585,34 @@ def certify(
             "gain), so its Jacobian at one time decides nothing: simulate it "
             "(`nejax.simulate`, `nejax.montecarlo`)."
         )
-    x_star = equilibrium_or_given(game, x_star, jnp.result_type(float))
-    constants = _theory_constants(game, x_star, region, num_samples, key)
-    if loop.paper_law:
-        local = _paper_local_test(loop, x_star)
-        condition = _paper_condition(loop, constants)
-        checks = _agent_checks(loop.agents, game)
-        internal_model = bool(np.asarray(loop.agents.internal_model))
-    else:
-        local = _law_local_test(loop, x_star)
-        condition = dict(condition_margin=float("nan"), condition_holds=None)
-        checks, internal_model = (), False
-    lam2 = None
-    if loop.partial_information:
-        a = np.asarray(loop.graph.adjacency)
-        lam2 = float(np.linalg.eigvalsh(np.diag(a.sum(axis=1)) - a)[1])
-    spectrum = local["spectrum"]
-    abscissa = float(np.max(spectrum.real)) if spectrum.size else -np.inf
-    return Certificate(
-        **constants,
-        lambda2=lam2,
-        **condition,
-        agents=checks,
-        **local,
-        abscissa=abscissa,
-        stable=bool(abscissa < -_MARGINAL_TOL),
-        global_verdict=constants["exact"],
-        x_star=np.asarray(x_star),
-        internal_model=internal_model,
-        partial_information=loop.partial_information,
-        law=type(loop.agents).__name__,
+
+
+def _law_evidence(loop: ClosedLoop, x_star, constants: dict) -> dict:
+    """What depends on the law: for the paper's, its local test in the coordinates
+    of `certify`, its condition and the agents' checks; for another, the spectrum of
+    its loop, and no condition."""
+    if not loop.paper_law:
+        return dict(
+            **_law_local_test(loop, x_star),
+            condition_margin=float("nan"),
+            condition_holds=None,
+            agents=(),
+            internal_model=False,
+        )
+    return dict(
+        **_paper_local_test(loop, x_star),
+        **_paper_condition(loop, constants),
+        agents=_agent_checks(loop.agents, loop.game),
+        internal_model=bool(np.asarray(loop.agents.internal_model)),
     )
+
+
+def _lambda2(loop: ClosedLoop) -> Optional[float]:
+    """$\\lambda_2(L)$ of the loop's graph (`None` in full information)."""
+    if not loop.partial_information:
+        return None
+    a = np.asarray(loop.graph.adjacency)
+    return float(np.linalg.eigvalsh(np.diag(a.sum(axis=1)) - a)[1])
 
 
 def _theory_constants(game: Game, x_star, region, num_samples: int, key) -> dict:
@@ -657,8 +679,7 @@ def _paper_condition(loop: ClosedLoop, constants: dict) -> dict:
     partial information, $\\mu > 0$ in full information."""
     mu, theta = constants["mu"], constants["condition_theta"]
     if loop.partial_information:
-        a = np.asarray(loop.graph.adjacency)
-        lam2 = float(np.linalg.eigvalsh(np.diag(a.sum(axis=1)) - a)[1])
+        lam2 = _lambda2(loop)
         margin = mu * (lam2 - theta) - theta**2
         holds = bool(mu > 0 and lam2 > theta and margin > 0)
     else:

@@ -54,6 +54,7 @@ Both agree to the solver's tolerance (`tests/test_programs.py`).
 from collections.abc import Callable
 import functools
 import time
+import types
 from typing import Any, NamedTuple, Optional, Union
 import warnings
 
@@ -80,13 +81,19 @@ from ._losses import (  # noqa: F401 (re-exported: `nejax._tune.LOSSES` etc.)
     terminal_error,
 )
 from ._network import GraphSchedule, refuse_time_varying
+from ._options import InitialConditions
 from ._progress import progress_bar, Stopwatch
 from ._sets import Ball, Box, live_entries
 from ._solution import Solution
 from ._tune_compiled import _loss_kind, _options, forward_options, gradient_method
 from ._tune_data import _Batches, _draw, _draw_graphs, _is_sampler, refuse_link_failures
 from ._tune_objectives import _ENGINES
-from ._worst_case import _check_shape
+from ._worst_case import (
+    _check_shape,
+    adaptive_tolerances,
+    check_max_enumeration,
+    driver_initial,
+)
 
 
 # --------------------------------------------------------------------------------------
@@ -210,12 +217,14 @@ def tune(
     inner_steps: int = 1,
     inner_warmup: int = 20,
     inner_optimizer: Optional[optax.GradientTransformation] = None,
+    initial: Optional[InitialConditions] = None,
     x0: Optional[ArrayLike] = None,
     v0: Optional[ArrayLike] = None,
     xi0: Union[None, str, ArrayLike] = None,
     estimates0: Optional[ArrayLike] = None,
     num_saves: int = 201,
     solver: Optional[diffrax.AbstractSolver] = None,
+    stepsize_controller: Optional[diffrax.AbstractStepSizeController] = None,
     rtol: float = 1e-6,
     atol: float = 1e-6,
     dt0: Optional[float] = None,
@@ -311,11 +320,20 @@ def tune(
       `"worst"`, simulated path: the candidates, the ascent steps per tuning step and
       before the first, and the ascent's optimiser (see above); the validation then
       runs in chunks of `num_starts`.
+    - `initial`: the initial conditions as one `nejax.InitialConditions`: its `x`,
+      `v`, `xi`, `estimates` are the keyword forms `x0`, `v0`, `xi0`, `estimates0`
+      (give each one way). Its `w` is left out, since `W` gives $w(0)$, and so is its
+      `law` (`tune` tunes the paper's law).
     - `x0`, `v0`, `xi0`, `estimates0`: initial conditions, as for `simulate` and
       `nejax.exact_loss`. `xi0="zero_estimate"` starts each observer at
       $\\xi_i(0) = -K_i v_i^{r-1}(0)$ for the current $K_i$ (a zero initial
       disturbance estimate, as the scenarios do), so the start does not change with
       the gains.
+    - `stepsize_controller`: the step of every simulation (training on the simulated
+      path, validation always): a `diffrax.PIDController(rtol=..., atol=...)` gives
+      its tolerances (the keyword forms `rtol`, `atol`; give them one way). The step
+      is always adaptive, so `diffrax.ConstantStepSize()` is an error (`dt0` sets
+      the initial step).
     - `num_saves`, `solver`, `rtol`, `atol`, `dt0`, `max_steps`, `adjoint`,
       `x_star`, `divergence_bound`: passed to `simulate` (training on the simulated
       path, validation always; the solve uses `throw=False`: failed elements are
@@ -343,27 +361,10 @@ def tune(
     **Returns:** a `TuneResult` holding the best validated iterate; its `loss_kind`
     says whether the training loss was exact or simulated.
     """
-    settings = _check_arguments(**locals())
-    refuse_link_failures(graphs)
-    if isinstance(graphs, GraphSchedule):
-        # The exact losses assume one fixed graph: a schedule is simulated.
-        if method == "exact":
-            refuse_time_varying(graphs, "`tune(method='exact')`")
-        method = "simulated"
-    kind = _loss_kind(game, agents, loss, objective, method)
+    settings = _check_arguments(locals())
+    kind = _training_kind(game, agents, graphs, settings)
     start = time.perf_counter()
-    # The bar exists from here, so that its clock includes the Nash equilibrium, the
-    # first validation and the compilation.
-    bar = progress_bar(
-        total=settings["steps"], desc=f"tune ({kind})", enabled=settings["progress"],
-        mininterval=2.0,
-    )
-    watch = Stopwatch(
-        "nejax.tune",
-        "the closed loop",
-        enabled=settings["progress"],
-        write=bar.write,
-    )
+    bar, watch = _progress(kind, settings)
     try:
         with watch:
             problem = _Problem(game, agents, W, graphs, validation, key, settings)
@@ -375,28 +376,69 @@ def tune(
     return _result(problem, engine, run, settings, time.perf_counter() - start)
 
 
-def _check_arguments(
-    game, agents, W, steps, key, t1, graphs, loss, objective, method, optimizer,
-    batch_size, resample, validation, validation_size, validate_every, tune_observer,
-    tune_prediction, margin, max_enumeration, num_starts, inner_steps, inner_warmup,
-    inner_optimizer, x0, v0, xi0, estimates0, num_saves, solver, rtol, atol, dt0,
-    max_steps, adjoint, x_star, divergence_bound, gradient, progress,
-) -> dict:
-    """Every structural check of `tune`'s arguments (nothing is compiled): the
-    normalised settings."""
-    ClosedLoop(game, agents)  # checks the types and sizes of game and agents
-    steps = check.integer("steps", steps, minimum=0)
-    check.prng_key("key", key)
-    objective = check.choice("objective", objective, OBJECTIVES)
-    method = check.choice("method", method, METHODS)
-    optimizer = _check_optimizer("optimizer", optimizer, optax.adam(1e-2))
+def _check_arguments(arguments: dict) -> dict:
+    """Every structural check of `tune`'s `arguments` (by name; nothing is compiled):
+    the normalised settings, the initial conditions as one `InitialConditions`."""
+    a = types.SimpleNamespace(**arguments)
+    ClosedLoop(a.game, a.agents)  # checks the types and sizes of game and agents
+    steps = check.integer("steps", a.steps, minimum=0)
+    check.prng_key("key", a.key)
+    objective = check.choice("objective", a.objective, OBJECTIVES)
+    method = check.choice("method", a.method, METHODS)
+    optimizer = _check_optimizer("optimizer", a.optimizer, optax.adam(1e-2))
     inner_optimizer = _check_optimizer(
-        "inner_optimizer", inner_optimizer, _default_inner_optimizer()
+        "inner_optimizer", a.inner_optimizer, _default_inner_optimizer()
     )
+    batch_size = a.batch_size
     if batch_size is not None:
         batch_size = check.integer("batch_size", batch_size, minimum=1)
-    if validate_every is None:
-        validate_every = max(1, steps // 5)
+    validate_every = max(1, steps // 5) if a.validate_every is None else a.validate_every
+    _check_disturbances(a.game, a.agents, a.W, objective, a.validation)
+    max_enumeration = check_max_enumeration(
+        a.max_enumeration, "larger boxes get the best vertex found."
+    )
+    initial = driver_initial(
+        a.initial, "`tune`", x0=a.x0, v0=a.v0, xi0=a.xi0, estimates0=a.estimates0
+    )
+    # (1e-6, 1e-6): `tune`'s default `rtol`, `atol`.
+    rtol, atol = adaptive_tolerances(
+        a.stepsize_controller, a.rtol, a.atol, "`tune`", defaults=(1e-6, 1e-6)
+    )
+    return dict(
+        steps=steps,
+        key=a.key,
+        loss=a.loss,
+        loss_fn=loss_function(a.loss),
+        objective=objective,
+        method=method,
+        optimizer=optimizer,
+        batch_size=batch_size,
+        resample=check.boolean("resample", a.resample),
+        validation_size=check.integer("validation_size", a.validation_size, minimum=1),
+        validate_every=check.integer("validate_every", validate_every, minimum=1),
+        tune_observer=check.boolean("tune_observer", a.tune_observer),
+        tune_prediction=check.boolean("tune_prediction", a.tune_prediction),
+        margin=check.positive("margin", a.margin),
+        max_enumeration=max_enumeration,
+        num_starts=check.integer("num_starts", a.num_starts, minimum=1),
+        inner_steps=check.integer("inner_steps", a.inner_steps, minimum=1),
+        inner_warmup=check.integer("inner_warmup", a.inner_warmup, minimum=0),
+        inner_optimizer=inner_optimizer,
+        progress=check.boolean("progress", a.progress),
+        gradient=check.choice("gradient", a.gradient, ("auto", "forward", "reverse")),
+        adjoint_given=a.adjoint is not None,
+        initial=initial,
+        options=_options(
+            a.t1, initial.x, initial.v, initial.xi, initial.estimates, a.num_saves,
+            a.solver, rtol, atol, a.dt0, a.max_steps, a.adjoint, a.x_star,
+            a.divergence_bound,
+        ),
+    )
+
+
+def _check_disturbances(game, agents, W, objective: str, validation) -> None:
+    """`W` is a set where `objective` needs one, and a fixed batch comes with held-out
+    disturbances."""
     if objective != "mean":
         if not isinstance(W, (Box, Ball)):
             raise TypeError(
@@ -413,41 +455,35 @@ def _check_arguments(
             "`W` is a fixed array of w(0), so pass held-out disturbances as "
             "`validation=` (an array of shape (V, N, q) or a sampler)."
         )
-    max_enumeration = check.integer("max_enumeration", max_enumeration, minimum=0)
-    if max_enumeration > 30:
-        raise ValueError(
-            f"`max_enumeration` must be at most 30 (2^30 vertices), got "
-            f"{max_enumeration}; larger boxes get the best vertex found."
-        )
-    return dict(
-        steps=steps,
-        key=key,
-        loss=loss,
-        loss_fn=loss_function(loss),
-        objective=objective,
-        method=method,
-        optimizer=optimizer,
-        batch_size=batch_size,
-        resample=check.boolean("resample", resample),
-        validation_size=check.integer("validation_size", validation_size, minimum=1),
-        validate_every=check.integer("validate_every", validate_every, minimum=1),
-        tune_observer=check.boolean("tune_observer", tune_observer),
-        tune_prediction=check.boolean("tune_prediction", tune_prediction),
-        margin=check.positive("margin", margin),
-        max_enumeration=max_enumeration,
-        num_starts=check.integer("num_starts", num_starts, minimum=1),
-        inner_steps=check.integer("inner_steps", inner_steps, minimum=1),
-        inner_warmup=check.integer("inner_warmup", inner_warmup, minimum=0),
-        inner_optimizer=inner_optimizer,
-        progress=check.boolean("progress", progress),
-        gradient=check.choice("gradient", gradient, ("auto", "forward", "reverse")),
-        adjoint_given=adjoint is not None,
-        initial=dict(x0=x0, v0=v0, xi0=xi0, estimates0=estimates0),
-        options=_options(
-            t1, x0, v0, xi0, estimates0, num_saves, solver, rtol, atol, dt0,
-            max_steps, adjoint, x_star, divergence_bound,
-        ),
+
+
+def _training_kind(game, agents, graphs, settings: dict) -> str:
+    """`"exact"` or `"simulated"`: how the training loss is computed."""
+    refuse_link_failures(graphs)
+    method = settings["method"]
+    if isinstance(graphs, GraphSchedule):
+        # The exact losses assume one fixed graph: a schedule is simulated.
+        if method == "exact":
+            refuse_time_varying(graphs, "`tune(method='exact')`")
+        method = "simulated"
+    return _loss_kind(game, agents, settings["loss"], settings["objective"], method)
+
+
+def _progress(kind: str, settings: dict):
+    """The progress bar and the stopwatch of a run. The bar exists from the start, so
+    that its clock includes the Nash equilibrium, the first validation and the
+    compilation."""
+    bar = progress_bar(
+        total=settings["steps"], desc=f"tune ({kind})", enabled=settings["progress"],
+        mininterval=2.0,
     )
+    watch = Stopwatch(
+        "nejax.tune",
+        "the closed loop",
+        enabled=settings["progress"],
+        write=bar.write,
+    )
+    return bar, watch
 
 
 def _check_optimizer(name: str, optimizer, default):
@@ -616,49 +652,19 @@ def _optimise(engine, params0, settings: dict, bar) -> _Run:
 
 
 def _result(problem: _Problem, engine, run: _Run, settings: dict, wall: float):
-    checked, steps = run.checked, settings["steps"]
+    checked = run.checked
     scores = [c.score for _, c, _ in checked]
     best = min(range(len(checked)), key=lambda k: scores[k] if np.isfinite(scores[k]) else np.inf)
     best_step, best_check, best_params = checked[best]
     first = checked[0][1]
-    last_step, last_score = checked[-1][0], scores[-1]
-    what = "held-out loss" if engine.statistic == "mean" else "held-out worst-case loss"
-    if steps > 0 and not (last_score <= best_check.score):
-        warnings.warn(
-            f"tune: the {what} rose from {best_check.score:.5g} (step {best_step}) to "
-            f"{last_score:.5g} (step {last_step}); returning the gains of step "
-            f"{best_step}. Lower the learning rate, or validate more often "
-            "(`validate_every`).",
-            stacklevel=3,
-        )
     gaps = np.asarray([c.gap for _, c, _ in checked])
-    if engine.kind == "exact" and np.nanmax(gaps, initial=0.0) > _GAP_WARNING:
-        warnings.warn(
-            f"tune: the exact and the simulated held-out losses differ by up to "
-            f"{100 * np.nanmax(gaps):.2g} % (relative); the simulation is too coarse "
-            "for this loss (raise `num_saves` or tighten `rtol`/`atol`).",
-            stacklevel=3,
-        )
+    _warn(engine, checked, best, settings["steps"], gaps)
     if settings["progress"]:
-        print(
-            f"validation ({engine.kind} training, simulated held-out "
-            f"{engine.statistic}): {first.score:.5g} -> {best_check.score:.5g} "
-            f"({100 * (1 - best_check.score / first.score):.1f} % lower; step "
-            f"{best_step} of {steps})"
-            + (
-                f"; exact vs simulated: largest relative gap {np.nanmax(gaps):.2g}"
-                if engine.kind == "exact"
-                else ""
-            )
-        )
+        _summarise(engine, first, checked[best], settings["steps"], gaps)
     # `device_put` of host arrays: `jnp.asarray` would compile a kernel per length.
     as_array = lambda xs, dtype: check.to_device(  # noqa: E731
         np.asarray([np.asarray(x) for x in xs], dtype=dtype).reshape(len(xs))
     )
-    worst = settings["objective"] == "worst"
-    inner_exact = None
-    if worst:
-        inner_exact = engine.kind == "exact" and getattr(engine.plan, "exact", False)
     return TuneResult(
         agents=agents_from_gains(best_params, problem.agents),
         parameters=best_params,
@@ -681,8 +687,57 @@ def _result(problem: _Problem, engine, run: _Run, settings: dict, wall: float):
         validation_statistic=engine.statistic,
         exact_gap=gaps if engine.kind == "exact" else None,
         inner=engine.inner,
-        inner_exact=inner_exact,
-        worst_w0=best_check.worst_w0 if worst else None,
-        worst_value=check.to_device(best_check.worst) if worst else None,
-        worst_history=np.asarray([c.worst for _, c, _ in checked]) if worst else None,
+        **_worst_fields(engine, checked, best_check, settings["objective"] == "worst"),
+    )
+
+
+def _warn(engine, checked: list, best: int, steps: int, gaps: np.ndarray) -> None:
+    """Warn when the held-out score rose after the best iterate, or when the exact and
+    the simulated held-out losses disagree (the simulation is too coarse)."""
+    best_step, best_check, _ = checked[best]
+    last_step, last_score = checked[-1][0], checked[-1][1].score
+    what = "held-out loss" if engine.statistic == "mean" else "held-out worst-case loss"
+    # stacklevel 4: the caller of `tune` (this function, `_result`, `tune`).
+    if steps > 0 and not (last_score <= best_check.score):
+        warnings.warn(
+            f"tune: the {what} rose from {best_check.score:.5g} (step {best_step}) to "
+            f"{last_score:.5g} (step {last_step}); returning the gains of step "
+            f"{best_step}. Lower the learning rate, or validate more often "
+            "(`validate_every`).",
+            stacklevel=4,
+        )
+    if engine.kind == "exact" and np.nanmax(gaps, initial=0.0) > _GAP_WARNING:
+        warnings.warn(
+            f"tune: the exact and the simulated held-out losses differ by up to "
+            f"{100 * np.nanmax(gaps):.2g} % (relative); the simulation is too coarse "
+            "for this loss (raise `num_saves` or tighten `rtol`/`atol`).",
+            stacklevel=4,
+        )
+
+
+def _summarise(engine, first, best, steps: int, gaps: np.ndarray) -> None:
+    """Print the validation scores before and at the returned iterate."""
+    best_step, best_check, _ = best
+    print(
+        f"validation ({engine.kind} training, simulated held-out "
+        f"{engine.statistic}): {first.score:.5g} -> {best_check.score:.5g} "
+        f"({100 * (1 - best_check.score / first.score):.1f} % lower; step "
+        f"{best_step} of {steps})"
+        + (
+            f"; exact vs simulated: largest relative gap {np.nanmax(gaps):.2g}"
+            if engine.kind == "exact"
+            else ""
+        )
+    )
+
+
+def _worst_fields(engine, checked: list, best_check, worst: bool) -> dict:
+    """`TuneResult`'s fields of objective `"worst"` (`None` otherwise)."""
+    if not worst:
+        return dict(inner_exact=None, worst_w0=None, worst_value=None, worst_history=None)
+    return dict(
+        inner_exact=engine.kind == "exact" and getattr(engine.plan, "exact", False),
+        worst_w0=best_check.worst_w0,
+        worst_value=check.to_device(best_check.worst),
+        worst_history=np.asarray([c.worst for _, c, _ in checked]),
     )

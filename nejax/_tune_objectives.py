@@ -189,9 +189,10 @@ class _Exact:
         p = self.p = problem
         self.objective = settings["objective"]
         self.statistic = "max" if self.objective == "worst" else "mean"
-        initial = settings["initial"]
+        initial = settings["initial"]  # an `InitialConditions`
         self.initial = initial_conditions(
-            p.game, p.agents, p.graphs is not None, **initial
+            p.game, p.agents, p.graphs is not None, initial.x, initial.v, initial.xi,
+            initial.estimates,
         )
         self.horizon = _horizon(settings["options"]["t1"])
         self.itse = jnp.asarray(settings["loss"] == "itse")

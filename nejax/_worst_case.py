@@ -75,6 +75,11 @@ from ._game import equilibrium_or_given, Game
 from ._graph import check_graphs, Graph
 from ._losses import loss_function
 from ._network import GraphSchedule, LinkFailures, refuse_time_varying
+from ._options import (
+    initial_conditions as merge_initial_conditions,
+    InitialConditions,
+    step_size_options,
+)
 from ._program import Program, program
 from ._sets import Ball, Box, live_entries, sample_w
 from ._simulate import simulate
@@ -580,16 +585,15 @@ def ascent_update(u, state, values, grads, project, optimizer):
     return jax.vmap(project)(optax.apply_updates(u, updates)), state
 
 
-def _ascent(
-    game, agents, W, live, graphs, loss_fn, options, key, num_starts, steps, optimizer
-):
+def _ascent(search: "_Search", loss_fn, options, num_starts, steps, optimizer):
+    W, live = search.W, search.live
     shape = live.shape
     to_w, project, to_u = _unit_map(W, live)
-    draws = sample_w(W, key, num_starts - 1, shape, live)
+    draws = sample_w(W, search.key, num_starts - 1, shape, live)
     starts = jnp.concatenate([to_w(jnp.zeros(shape))[None], draws])
     u0 = jax.vmap(lambda w: project(to_u(w)))(starts)
     starts = jax.vmap(to_w)(u0)
-    graph_batch = _batch_of_graphs(graphs, float(options["t1"]))
+    graph_batch = _batch_of_graphs(search.graphs, float(options["t1"]))
     live_key = tuple(map(tuple, live.tolist()))  # hashable: static under `filter_jit`
     state = jax.vmap(optimizer.init)(u0)
     u = u0
@@ -600,8 +604,8 @@ def _ascent(
         values, u_next, state = _ascent_step(
             u,
             state,
-            game,
-            agents,
+            search.game,
+            search.agents,
             W,
             live_key,
             graph_batch,
@@ -635,6 +639,7 @@ def worst_case(
     key: Optional[Array] = None,
     method: str = "auto",
     t1: Optional[RealScalarLike] = None,
+    initial: Optional[InitialConditions] = None,
     x0: Optional[ArrayLike] = None,
     v0: Optional[ArrayLike] = None,
     xi0: Union[None, str, ArrayLike] = None,
@@ -645,6 +650,7 @@ def worst_case(
     optimizer: Optional[optax.GradientTransformation] = None,
     num_saves: int = 201,
     solver: Optional[diffrax.AbstractSolver] = None,
+    stepsize_controller: Optional[diffrax.AbstractStepSizeController] = None,
     rtol: float = 1e-6,
     atol: float = 1e-6,
     dt0: Optional[float] = None,
@@ -674,6 +680,10 @@ def worst_case(
       `"itse"`, else ascent), `"exact"` or `"ascent"`.
     - `t1`: the horizon: `None` is $[0, \\infty)$ on the exact path; the ascent path
       simulates $[0, t_1]$ and needs it.
+    - `initial`: the initial conditions as one `nejax.InitialConditions`: its `x`,
+      `v`, `xi`, `estimates` are the keyword forms `x0`, `v0`, `xi0`, `estimates0`
+      (give each one way). Its `w` is left out, since $w(0)$ is what is searched
+      over `W`, and so is its `law` (the law starts from its own initial conditions).
     - `x0`, `v0`, `xi0` (`None`, an array or `"zero_estimate"`), `estimates0`: the
       initial conditions, as `nejax.exact_loss` / `nejax.simulate`.
     - `max_enumeration`: the largest number of free Box coordinates whose $2^k$
@@ -683,6 +693,10 @@ def worst_case(
       (default Adam with a step of 0.2 decaying to 0 over `steps` by a cosine
       schedule), in coordinates where `W` is the unit box or ball. Every iterate is
       projected back into `W` before it is evaluated.
+    - `stepsize_controller`: the ascent path's step: a
+      `diffrax.PIDController(rtol=..., atol=...)` gives its tolerances (the keyword
+      forms `rtol`, `atol`; give them one way). The step is always adaptive, so
+      `diffrax.ConstantStepSize()` is an error (`dt0` sets the initial step).
     - `num_saves`, `solver`, `rtol`, `atol`, `dt0`, `max_steps`, `x_star`,
       `divergence_bound`: passed to `nejax.simulate` on the ascent path (the solve
       uses `throw=False`; a failed solve is a failure, not a maximum).
@@ -701,6 +715,44 @@ def worst_case(
     if not isinstance(W, (Box, Ball)):
         _check_set(W, "W", "the worst case")
     method = check.choice("method", method, METHODS)
+    search = _search(game, agents, W, graphs, key)
+    initial = driver_initial(
+        initial, "`worst_case`", x0=x0, v0=v0, xi0=xi0, estimates0=estimates0
+    )
+    rtol, atol = adaptive_tolerances(
+        stepsize_controller, rtol, atol, "`worst_case`", defaults=(1e-6, 1e-6)
+    )
+    if _use_exact(method, search, loss):
+        return _exact_worst_case(search, loss, initial, t1, max_enumeration)
+    solve = dict(
+        num_saves=num_saves,
+        solver=solver,
+        rtol=rtol,
+        atol=atol,
+        dt0=dt0,
+        max_steps=max_steps,
+        x_star=x_star,
+        divergence_bound=divergence_bound,
+        adjoint=adjoint,
+    )
+    return _ascent_worst_case(
+        search, loss, t1, initial, solve, num_starts, steps, optimizer
+    )
+
+
+class _Search(NamedTuple):
+    """A checked `worst_case` problem: the loop (shared agents broadcast), the set, the
+    graphs, the key of the random starts and the live entries of $w$, shape `(N, q)`."""
+
+    game: Game
+    agents: Agents
+    W: Union[Box, Ball]
+    graphs: Optional[Graph]
+    key: Array
+    live: np.ndarray
+
+
+def _search(game, agents, W, graphs, key) -> _Search:
     n_a = game.num_agents if isinstance(game, Game) else None
     plant = ClosedLoop(game, agents).plant  # the types and sizes of game and agents
     agents = broadcast_law(agents, n_a)
@@ -710,69 +762,90 @@ def worst_case(
     shape = (n_a, plant.exosystem_size)
     live = live_entries(plant.exosystem_sizes, shape[1])
     _check_shape(W, shape)
+    return _Search(game, agents, W, graphs, key, live)
 
+
+def _use_exact(method: str, search: _Search, loss) -> bool:
+    """Whether `method` (checked) takes the exact path; `"exact"` refuses what it
+    cannot do."""
+    game, agents = search.game, search.agents
     exact_ok = (
         isinstance(loss, str)
         and loss in EXACT_LOSSES
         and isinstance(agents, Agents)
-        and not isinstance(graphs, (GraphSchedule, LinkFailures))
+        and not isinstance(search.graphs, (GraphSchedule, LinkFailures))
     )
     if method == "exact":
         require_paper_law(agents, "`worst_case(method='exact')`")
-        refuse_time_varying(graphs, "`worst_case(method='exact')`")
+        refuse_time_varying(search.graphs, "`worst_case(method='exact')`")
         if not exact_ok:
             raise ValueError(
                 f"`method='exact'` needs `loss` 'ise' or 'itse', got {loss!r}; use "
                 "`method='ascent'` (with `t1`) for other losses."
             )
         require_quadratic(game, "`worst_case(method='exact')`")
-        use_exact = True
-    elif method == "ascent":
-        use_exact = False
-    else:
-        use_exact = exact_ok and (check.is_traced(game) or is_quadratic(game))
+        return True
+    if method == "ascent":
+        return False
+    return exact_ok and (check.is_traced(game) or is_quadratic(game))
 
-    if use_exact:
-        max_enumeration = check.integer("max_enumeration", max_enumeration, minimum=0)
-        if max_enumeration > 30:
-            raise ValueError(
-                f"`max_enumeration` must be at most 30 (2^30 vertices), got "
-                f"{max_enumeration}; larger boxes get a bound and the best vertex found."
-            )
-        options = initial_conditions(
-            game, agents, graphs is not None, x0, v0, xi0, estimates0
-        )
-        horizon = _horizon(t1)
-        quad = _mean_quadratic_loss(
-            game, agents, graphs, options, horizon, jnp.asarray(loss == "itse")
-        )
-        quad = dataclasses.replace(quad, loss=loss)
-        status = int(quad.status)
-        if status != CONVERGED:
-            # Not converging: the loss is infinite wherever w(0) excites the error.
-            w, value = _not_converged(quad, W, shape, live)
-            return WorstCase(
-                exact=True,
-                w0=w,
-                value=value,
-                bound=value,
-                method="not_converged",
-                reason=STATUS_REASONS[status],
-            )
-        w, value, bound, plan, exact = _quadratic_maximum(
-            quad, W, live, max_enumeration, key
-        )
+
+def _exact_worst_case(
+    search: _Search, loss: str, initial: InitialConditions, t1, max_enumeration
+) -> WorstCase:
+    """The exact path: the quadratic loss, then its maximum over `W`."""
+    max_enumeration = check_max_enumeration(
+        max_enumeration, "larger boxes get a bound and the best vertex found."
+    )
+    quad = _exact_quadratic_loss(search, loss, initial, t1)
+    status = int(quad.status)
+    if status != CONVERGED:
+        # Not converging: the loss is infinite wherever w(0) excites the error.
+        w, value = _not_converged(quad, search.W, search.live.shape, search.live)
         return WorstCase(
-            exact=exact,
+            exact=True,
             w0=w,
             value=value,
-            bound=bound,
-            method=plan.kind,
+            bound=value,
+            method="not_converged",
             reason=STATUS_REASONS[status],
-            num_vertices=plan.num_vertices,
-            num_starts=plan.num_starts,
         )
+    w, value, bound, plan, exact = _quadratic_maximum(
+        quad, search.W, search.live, max_enumeration, search.key
+    )
+    return WorstCase(
+        exact=exact,
+        w0=w,
+        value=value,
+        bound=bound,
+        method=plan.kind,
+        reason=STATUS_REASONS[status],
+        num_vertices=plan.num_vertices,
+        num_starts=plan.num_starts,
+    )
 
+
+def _exact_quadratic_loss(
+    search: _Search, loss: str, initial: InitialConditions, t1
+) -> QuadraticLoss:
+    """The exact loss of the search's loop (the mean over a batch of graphs)."""
+    game, agents, graphs = search.game, search.agents, search.graphs
+    options = initial_conditions(
+        game, agents, graphs is not None, initial.x, initial.v, initial.xi,
+        initial.estimates,
+    )
+    quad = _mean_quadratic_loss(
+        game, agents, graphs, options, _horizon(t1), jnp.asarray(loss == "itse")
+    )
+    return dataclasses.replace(quad, loss=loss)
+
+
+def _ascent_worst_case(
+    search: _Search, loss, t1, initial: InitialConditions, solve: dict, num_starts,
+    steps, optimizer,
+) -> WorstCase:
+    """The ascent path: projected ascent of the simulated loss from several starts;
+    `solve` holds `worst_case`'s keywords for `nejax.simulate`."""
     if t1 is None:
         raise ValueError(
             "`t1` is required for the ascent path (it simulates on [0, t1]); pass e.g. "
@@ -780,48 +853,16 @@ def worst_case(
             "infinite-horizon worst case."
         )
     t1 = check.positive("t1", t1)
-    rtol, atol = check.tolerances(rtol, atol)
+    rtol, atol = check.tolerances(solve["rtol"], solve["atol"])
     num_starts = check.integer("num_starts", num_starts, minimum=1)
     steps = check.integer("steps", steps, minimum=0)
-    if optimizer is None:
-        optimizer = _default_optimizer(steps)
-    if not isinstance(optimizer, optax.GradientTransformation):
-        raise TypeError(
-            "`optimizer` must be an `optax.GradientTransformation` (e.g. "
-            f"`optax.adam(0.1)`), got {type(optimizer).__name__}."
-        )
+    optimizer = _check_optimizer(optimizer, steps)
     loss_fn = loss_function(loss, where=" for the ascent path")
-    if isinstance(xi0, str):
-        _initial_observer(xi0)  # checks the name; `simulate` reads it
-    x_star = equilibrium_or_given(game, x_star, jnp.result_type(float))
-    options = dict(
-        t1=t1,
-        x0=_array(x0),
-        v0=_array(v0),
-        xi0=xi0 if isinstance(xi0, str) else _array(xi0),
-        estimates0=_array(estimates0),
-        num_saves=check.integer("num_saves", num_saves, minimum=2),
-        solver=check.solver(solver),
-        rtol=rtol,
-        atol=atol,
-        dt0=check.optional_positive("dt0", dt0),
-        max_steps=check.integer("max_steps", max_steps, minimum=1),
-        x_star=x_star,
-        divergence_bound=check.optional_positive("divergence_bound", divergence_bound),
-        adjoint=diffrax.ForwardMode() if adjoint is None else check.adjoint(adjoint),
+    options = _simulate_options(
+        search.game, t1, initial, dict(solve, rtol=rtol, atol=atol)
     )
     w, value, starts, start_values, values, failures = _ascent(
-        game,
-        agents,
-        W,
-        live,
-        graphs,
-        loss_fn,
-        options,
-        key,
-        num_starts,
-        steps,
-        optimizer,
+        search, loss_fn, options, num_starts, steps, optimizer
     )
     return WorstCase(
         exact=False,
@@ -836,6 +877,101 @@ def worst_case(
         steps=steps,
         num_starts=int(starts.shape[0]),
     )
+
+
+def _check_optimizer(optimizer, steps: int) -> optax.GradientTransformation:
+    if optimizer is None:
+        return _default_optimizer(steps)
+    if not isinstance(optimizer, optax.GradientTransformation):
+        raise TypeError(
+            "`optimizer` must be an `optax.GradientTransformation` (e.g. "
+            f"`optax.adam(0.1)`), got {type(optimizer).__name__}."
+        )
+    return optimizer
+
+
+def _simulate_options(game, t1, initial: InitialConditions, solve: dict) -> dict:
+    """The keywords of `nejax.simulate` on the ascent path, checked, with arrays
+    as arrays (the tolerances in `solve` checked already)."""
+    xi0 = initial.xi
+    if isinstance(xi0, str):
+        _initial_observer(xi0)  # checks the name; `simulate` reads it
+    x_star = equilibrium_or_given(game, solve["x_star"], jnp.result_type(float))
+    adjoint = solve["adjoint"]
+    return dict(
+        t1=t1,
+        x0=_array(initial.x),
+        v0=_array(initial.v),
+        xi0=xi0 if isinstance(xi0, str) else _array(xi0),
+        estimates0=_array(initial.estimates),
+        num_saves=check.integer("num_saves", solve["num_saves"], minimum=2),
+        solver=check.solver(solve["solver"]),
+        rtol=solve["rtol"],
+        atol=solve["atol"],
+        dt0=check.optional_positive("dt0", solve["dt0"]),
+        max_steps=check.integer("max_steps", solve["max_steps"], minimum=1),
+        x_star=x_star,
+        divergence_bound=check.optional_positive(
+            "divergence_bound", solve["divergence_bound"]
+        ),
+        adjoint=diffrax.ForwardMode() if adjoint is None else check.adjoint(adjoint),
+    )
+
+
+# --------------------------------------------------------------------------------------
+# The options shared with `nejax.tune`: the initial conditions and the step.
+
+
+def driver_initial(
+    initial: Optional[InitialConditions], where: str, **keywords
+) -> InitialConditions:
+    """`initial` merged with the keyword forms (`x0=...`) for a tool that draws $w(0)$
+    from its set and runs the paper's initial conditions only (`where`: `tune`,
+    `worst_case`); see `nejax._options.initial_conditions`."""
+    merged = merge_initial_conditions(initial, with_w=False, **keywords)
+    if merged.law is not None:
+        raise ValueError(
+            f"`initial.law` is not used by {where}: the law starts from its own "
+            "initial conditions here; leave `law` out (`nejax.simulate` takes it)."
+        )
+    return merged
+
+
+def adaptive_tolerances(
+    stepsize_controller, rtol, atol, where: str, defaults: tuple[float, float]
+):
+    """`(rtol, atol)` from `stepsize_controller` (a `diffrax.PIDController`) or the
+    keyword forms (whose defaults are `defaults`); a fixed step is refused, since
+    `where` simulates with an adaptive step only."""
+    rtol, atol, adaptive = step_size_options(
+        stepsize_controller,
+        rtol=rtol,
+        atol=atol,
+        adaptive=None,
+        default_rtol=defaults[0],
+        default_atol=defaults[1],
+    )
+    if adaptive is False:
+        raise ValueError(
+            f"`stepsize_controller=diffrax.ConstantStepSize()`: {where} has no fixed "
+            "step, its simulations take an adaptive one (`nejax.simulate` takes a "
+            "fixed step only with `noise` or `plant_disturbance`); pass "
+            "`diffrax.PIDController(rtol=..., atol=...)`, and `dt0` for the initial "
+            "step."
+        )
+    return rtol, atol
+
+
+def check_max_enumeration(max_enumeration, beyond: str) -> int:
+    """At most 30 free coordinates are enumerated; `beyond` says what larger boxes
+    get."""
+    max_enumeration = check.integer("max_enumeration", max_enumeration, minimum=0)
+    if max_enumeration > 30:
+        raise ValueError(
+            f"`max_enumeration` must be at most 30 (2^30 vertices), got "
+            f"{max_enumeration}; {beyond}"
+        )
+    return max_enumeration
 
 
 @functools.lru_cache(maxsize=16)

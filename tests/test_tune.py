@@ -556,3 +556,73 @@ def _quartic_vertex_losses(a, agents, t1=3.0, num_saves=31):
         e2 = np.sum((sol.y[:2].T - x_star) ** 2, axis=1)
         losses.append(np.sum(0.5 * (e2[1:] + e2[:-1]) * np.diff(ts)))
     return vertices, np.array(losses)
+
+
+# ------------------------------------------------------------------ options as objects
+
+
+@pytest.mark.parametrize("method", ["auto", "simulated"])
+def test_initial_conditions_and_step_size_controller_as_objects(method):
+    """`initial=` and `stepsize_controller=` give what `x0=` and `rtol=`, `atol=` give
+    (the tolerances are not the defaults, and x(0) is not zero, so a dropped option
+    shows)."""
+    import diffrax
+
+    solve = {k: v for k, v in ROBUST.items() if k not in ("x0", "rtol", "atol")}
+    common = dict(
+        steps=2,
+        key=jax.random.key(0),
+        optimizer=optax.adam(0.2),
+        batch_size=4,
+        validation_size=10,
+        method=method,
+        progress=False,
+        **solve,
+    )
+    game, agents = two_agent_game(), order_1_agents(-0.3)
+    by_keyword = nx.tune(
+        game, agents, W_ROBUST, x0=ROBUST["x0"], rtol=ROBUST["rtol"], atol=ROBUST["atol"],
+        **common,
+    )
+    by_object = nx.tune(
+        game,
+        agents,
+        W_ROBUST,
+        initial=nx.InitialConditions(x=ROBUST["x0"]),
+        stepsize_controller=diffrax.PIDController(rtol=ROBUST["rtol"], atol=ROBUST["atol"]),
+        **common,
+    )
+    assert by_object.loss_kind == ("exact" if method == "auto" else "simulated")
+    np.testing.assert_array_equal(by_object.loss_history, by_keyword.loss_history)
+    np.testing.assert_array_equal(
+        by_object.validation_history, by_keyword.validation_history
+    )
+    for a, b in zip(
+        jax.tree_util.tree_leaves(by_object.parameters),
+        jax.tree_util.tree_leaves(by_keyword.parameters),
+    ):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_options_as_objects_errors():
+    import diffrax
+
+    def run(**kw):
+        nx.tune(
+            two_agent_game(), order_1_agents(-0.3), W_ROBUST, steps=1,
+            key=jax.random.key(0), t1=1.0, progress=False, **kw,
+        )
+
+    x0 = ROBUST["x0"]
+    with pytest.raises(ValueError, match="the initial x is given twice, as `x0`"):
+        run(x0=x0, initial=nx.InitialConditions(x=x0))
+    with pytest.raises(ValueError, match=re.escape("`initial.w` is not used here")):
+        run(initial=nx.InitialConditions(w=jnp.zeros((2, 1))))
+    with pytest.raises(ValueError, match=re.escape("`initial.law` is not used by `tune`")):
+        run(initial=nx.InitialConditions(law=jnp.zeros(2)))
+    with pytest.raises(TypeError, match="`initial` must be a `nejax.InitialConditions`"):
+        run(initial=dict(x=x0))
+    with pytest.raises(ValueError, match=re.escape("`tune` has no fixed step")):
+        run(stepsize_controller=diffrax.ConstantStepSize())
+    with pytest.raises(ValueError, match="the tolerances are given twice"):
+        run(stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-8), rtol=1e-7)

@@ -338,3 +338,64 @@ def test_bad_input():
         nx.worst_case(game, agents, W, graphs=split)
     with pytest.raises(ValueError, match="`graphs`: graph 1 is disconnected"):
         nx.worst_case(game, agents, W, graphs=nx.Graph.stack([nx.Graph.path(2), split]))
+
+
+# --------------------------------------------------------------------------------------
+# Options as objects.
+
+
+def test_options_as_objects_give_the_keyword_results():
+    import diffrax
+    from helpers import quadratic_game
+
+    # The exact path: every initial condition of a partial-information loop.
+    game, agents, graph, initial, _, _ = random_loop("partial", 0)
+    initial.pop("w0")
+    B = nx.Ball(jnp.full((game.num_agents, agents.exosystem_size), 0.4), 1.5)
+    by_keyword = nx.worst_case(game, agents, B, graphs=graph, xi0="zero_estimate", **initial)
+    fields = {name[:-1]: value for name, value in initial.items()}  # x0 -> x, ...
+    by_object = nx.worst_case(
+        game, agents, B, graphs=graph,
+        initial=nx.InitialConditions(xi="zero_estimate", **fields),
+    )
+    assert by_object.exact and by_object.method == by_keyword.method == "trust_region"
+    np.testing.assert_array_equal(by_object.w0, by_keyword.w0)
+    assert float(by_object.value) == float(by_keyword.value)
+
+    # The ascent path, where the tolerances matter (not the defaults: a dropped
+    # controller shows).
+    game = quadratic_game(np.array([[1.0, 0.25], [0.25, 1.0]]), np.array([1.0, -0.5]))
+    agents = nx.Agents(order=1, disturbance=nx.disturbance.constant(1), observer_poles=[-1.0])
+    x0 = np.array([0.3, -0.2])
+    common = dict(method="ascent", t1=2.0, num_starts=2, steps=2, num_saves=21)
+    W = nx.Box(-1.0, 1.0)
+    by_keyword = nx.worst_case(game, agents, W, x0=x0, rtol=1e-9, atol=1e-9, **common)
+    by_object = nx.worst_case(
+        game, agents, W,
+        initial=nx.InitialConditions(x=x0),
+        stepsize_controller=diffrax.PIDController(rtol=1e-9, atol=1e-9),
+        **common,
+    )
+    assert by_object.method == "projected_ascent" and by_object.failures == 0
+    for name in ("w0", "value", "values", "start_values", "starts"):
+        np.testing.assert_array_equal(getattr(by_object, name), getattr(by_keyword, name))
+
+
+def test_options_as_objects_errors():
+    import diffrax
+
+    game, agents = unstable_loop()
+    W = nx.Box(0.0, 1.0)
+    with pytest.raises(ValueError, match="the initial x is given twice, as `x0`"):
+        nx.worst_case(game, agents, W, x0=np.ones(2), initial=nx.InitialConditions(x=np.ones(2)))
+    with pytest.raises(ValueError, match="`initial.w` is not used here"):
+        nx.worst_case(game, agents, W, initial=nx.InitialConditions(w=np.ones((2, 1))))
+    with pytest.raises(ValueError, match="`initial.law` is not used by `worst_case`"):
+        nx.worst_case(game, agents, W, initial=nx.InitialConditions(law=np.ones(2)))
+    with pytest.raises(ValueError, match="`worst_case` has no fixed step"):
+        nx.worst_case(game, agents, W, stepsize_controller=diffrax.ConstantStepSize())
+    with pytest.raises(ValueError, match="the tolerances are given twice"):
+        nx.worst_case(
+            game, agents, W, atol=1e-3,
+            stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-8),
+        )
