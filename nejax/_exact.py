@@ -246,19 +246,6 @@ def is_quadratic(game: Game, *, seed: int = 1234) -> bool:
     )
 
 
-def require_paper_law(agents, what: str) -> None:
-    """Raise a `ValueError` that says what to use instead unless `agents` is the
-    paper's law: the exact tools work in its error coordinates."""
-    if not isinstance(agents, Agents):
-        raise ValueError(
-            f"{what} works in the error coordinates of the paper's law "
-            f"(`nejax.Agents`: its observer error decouples from the disturbance), not "
-            f"for `{type(agents).__name__}`; simulate it instead (`nejax.simulate`, "
-            "`nejax.montecarlo`, `nejax.tune(method='simulated')`, "
-            "`nejax.worst_case(..., method='ascent', t1=...)`)."
-        )
-
-
 def require_quadratic(game: Game, what: str = "the exact loss") -> None:
     """Raise a `ValueError` that says what to use instead unless `game` is quadratic
     (skipped when the game's parameters are traced)."""
@@ -314,7 +301,7 @@ def _initial_observer(xi0) -> tuple[Optional[Array], bool]:
 
 def exact_loss(
     game: Game,
-    agents: Agents,
+    agents: AbstractLaw,
     graph: Optional[Graph] = None,
     *,
     loss: str = "ise",

@@ -43,13 +43,14 @@ import numpy as np
 
 from . import _validate as check
 from ._affine_loop import affine_structure, AffineStructure, require_time_invariant
-from ._agent import Agents, structural_internal_model
+from ._agent import structural_internal_model
 from ._closed_loop import ClosedLoop
 from ._custom_types import Array, ArrayLike, Float
 from ._error_coordinates import coordinates, traced_change_of_coordinates
 from ._exact import is_quadratic
 from ._game import equilibrium_or_given, Game
 from ._graph import Graph
+from ._law import AbstractLaw
 from ._linear import expm, flat_vector_field, is_affine
 from ._lyapunov import solve_lyapunov
 from ._network import refuse_time_varying
@@ -177,7 +178,7 @@ def _equilibrium(game: Game, x_star) -> tuple[Array, bool]:
 
 def stationary_covariance(
     game: Game,
-    agents: Agents,
+    agents: AbstractLaw,
     graph: Optional[Graph] = None,
     noise: Optional[Noise] = None,
     *,
@@ -302,7 +303,7 @@ class FrequencyResponse(eqx.Module):
 
 def frequency_response(
     game: Game,
-    agents: Agents,
+    agents: AbstractLaw,
     graph: Optional[Graph] = None,
     omegas: ArrayLike = (),
     *,

@@ -62,17 +62,20 @@ from ._exact import (
     EXACT_LOSSES,
     initial_conditions,
     is_quadratic,
+    law_exact_loss,
+    law_initial_state,
     NOT_FINITE,
     NOT_HURWITZ,
     quadratic_loss,
     QuadraticLoss,
-    require_paper_law,
     require_quadratic,
     STATUS_REASONS,
 )
 from ._gains import broadcast_law
 from ._game import equilibrium_or_given, Game
 from ._graph import check_graphs, Graph
+from ._law import AbstractLaw
+from ._linear import is_affine, is_autonomous
 from ._losses import loss_function
 from ._network import GraphSchedule, LinkFailures, refuse_time_varying
 from ._options import (
@@ -631,7 +634,7 @@ def _ascent(search: "_Search", loss_fn, options, num_starts, steps, optimizer):
 
 def worst_case(
     game: Game,
-    agents: Agents,
+    agents: AbstractLaw,
     W: Union[Box, Ball],
     *,
     loss: Union[str, Callable[[Solution], Array]] = "ise",
@@ -772,11 +775,9 @@ def _use_exact(method: str, search: _Search, loss) -> bool:
     exact_ok = (
         isinstance(loss, str)
         and loss in EXACT_LOSSES
-        and isinstance(agents, Agents)
         and not isinstance(search.graphs, (GraphSchedule, LinkFailures))
     )
     if method == "exact":
-        require_paper_law(agents, "`worst_case(method='exact')`")
         refuse_time_varying(search.graphs, "`worst_case(method='exact')`")
         if not exact_ok:
             raise ValueError(
@@ -787,7 +788,21 @@ def _use_exact(method: str, search: _Search, loss) -> bool:
         return True
     if method == "ascent":
         return False
-    return exact_ok and (check.is_traced(game) or is_quadratic(game))
+    if not (exact_ok and (check.is_traced(game) or is_quadratic(game))):
+        return False
+    return isinstance(agents, Agents) or _affine_law(search)
+
+
+def _affine_law(search: _Search) -> bool:
+    """Whether a law other than the paper's has an affine, time-invariant closed loop
+    on the search's (first) graph, so that `"auto"` can take the exact path."""
+    graphs = search.graphs
+    graph = graphs if graphs is None or graphs.adjacency.ndim == 2 else _one_graph(graphs, 0)
+    loop = ClosedLoop(search.game, search.agents, graph)
+    template = loop.initial_state()
+    return loop.agents.autonomous and is_autonomous(loop, template) and is_affine(
+        loop, template
+    )
 
 
 def _exact_worst_case(
@@ -830,6 +845,8 @@ def _exact_quadratic_loss(
 ) -> QuadraticLoss:
     """The exact loss of the search's loop (the mean over a batch of graphs)."""
     game, agents, graphs = search.game, search.agents, search.graphs
+    if not isinstance(agents, Agents):
+        return _law_quadratic_loss(search, loss, initial, t1)
     options = initial_conditions(
         game, agents, graphs is not None, initial.x, initial.v, initial.xi,
         initial.estimates,
@@ -838,6 +855,34 @@ def _exact_quadratic_loss(
         game, agents, graphs, options, _horizon(t1), jnp.asarray(loss == "itse")
     )
     return dataclasses.replace(quad, loss=loss)
+
+
+def _law_quadratic_loss(
+    search: _Search, loss: str, initial: InitialConditions, t1
+) -> QuadraticLoss:
+    """`_exact_quadratic_loss` for a law other than the paper's, through its regulator
+    equations (`nejax._affine_loop`): one graph at a time, since each graph decides
+    which states the actions depend on."""
+    graphs = search.graphs
+    batch = None if graphs is None or graphs.adjacency.ndim == 2 else graphs.adjacency.shape[0]
+    quads = []
+    for k in range(1 if batch is None else batch):
+        graph = graphs if batch is None else _one_graph(graphs, k)
+        loop = ClosedLoop(search.game, search.agents, graph)
+        start = law_initial_state(loop, initial.x, initial.v, initial.xi, initial.estimates, None)
+        quads.append(law_exact_loss(
+            loop, start, _horizon(t1), jnp.asarray(loss == "itse"),
+            "`worst_case(method='exact')`",
+        ))
+    quad = quads[0] if batch is None else _combined(
+        jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *quads)
+    )
+    return dataclasses.replace(quad, loss=loss)
+
+
+def _one_graph(graphs: Graph, k: int) -> Graph:
+    """Graph `k` of a `Graph.stack` batch."""
+    return jax.tree_util.tree_map(lambda leaf: leaf[k], graphs)
 
 
 def _ascent_worst_case(

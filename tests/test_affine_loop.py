@@ -195,3 +195,23 @@ def test_exact_tools_say_which_law_they_cannot_serve():
         nx.exact_loss(game, integral_play(), xi0=np.zeros((2, 1)))
     with pytest.raises(ValueError, match="`law0` is the initial state of a law other than `nejax.Agents`"):
         nx.exact_loss(game, nx.Agents(order=1), law0=np.zeros((2, 1)))
+
+
+def test_the_exact_worst_case_of_a_law_is_the_largest_vertex_loss():
+    """`worst_case` takes an affine law's exact loss (`method="auto"` finds it affine):
+    on a box the maximum of the convex quadratic form is at a vertex, the best of the
+    four corners evaluated one by one."""
+    game, law = quadratic(), integral_play()
+    W = nx.Box(-0.5 * np.ones((2, 1)), np.array([[0.5], [1.0]]))
+    worst = nx.worst_case(game, law, W, x0=X0)
+    assert worst.exact and worst.method == "vertex_enumeration"
+    quad = nx.exact_loss(game, law, x0=X0)
+    corners = [np.array([[a], [b]]) for a in (-0.5, 0.5) for b in (-0.5, 1.0)]
+    values = [float(quad(c)) for c in corners]
+    assert float(worst.value) == pytest.approx(max(values), rel=1e-12)
+    np.testing.assert_allclose(worst.w0, corners[int(np.argmax(values))])
+    es = nx.laws.ExtremumSeeking(
+        nx.Plant(order=1), amplitudes=[0.1, 0.1], frequencies=[20.0, 27.0], gains=[4.0, 4.0]
+    )
+    with pytest.raises(ValueError, match="`worst_case\\(method='exact'\\)` needs a time-invariant closed loop"):
+        nx.worst_case(game, es, W, method="exact")
