@@ -61,6 +61,7 @@ from ._law import AbstractLaw
 from ._linear import affine_parts, expm, flat_vector_field
 from ._lyapunov import solve_lyapunov
 from ._network import refuse_time_varying
+from ._options import initial_conditions as merge_initial_conditions, InitialConditions
 from ._program import program
 from ._sets import Ball, Box, check_shape, live_entries
 
@@ -311,6 +312,7 @@ def exact_loss(
     xi0: Union[None, str, ArrayLike] = None,
     estimates0: Optional[ArrayLike] = None,
     law0: Any = None,
+    initial: Optional[InitialConditions] = None,
 ) -> QuadraticLoss:
     """The exact loss of a quadratic game's closed loop as a quadratic form in $w(0)$.
 
@@ -338,6 +340,8 @@ def exact_loss(
       shape `(N, q)`, or `"zero_estimate"` for $\\xi_i(0) = -K_i v_i^{r-1}(0)$ (a zero
       initial disturbance estimate, as the scenarios start; then $\\rho(0) = w(0)$).
     - `law0`: the initial state of a law other than the paper's (as for `simulate`).
+    - `initial`: the same initial conditions as one `nejax.InitialConditions`
+      (without `w`: the loss is a form in $w(0)$), instead of the keywords.
 
     **Returns:** a `QuadraticLoss`; call it on $w(0)$ or take its `expectation` over a
     `Box` / `Ball`. Its `status` says whether the loop converges: the loss is `inf`
@@ -354,6 +358,12 @@ def exact_loss(
             f"{type(agents).__name__}."
         )
     refuse_time_varying(graph, "`exact_loss`")
+    given = merge_initial_conditions(
+        initial, with_w=False, x0=x0, v0=v0, xi0=xi0, estimates0=estimates0, law0=law0
+    )
+    x0, v0, xi0, estimates0, law0 = (
+        given.x, given.v, given.xi, given.estimates, given.law
+    )
     loss = _loss_name(loss)
     horizon = _horizon(t1)
     # The structure (game, agents, graph: sizes, connectivity) on the host, before the

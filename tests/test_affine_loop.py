@@ -215,3 +215,14 @@ def test_the_exact_worst_case_of_a_law_is_the_largest_vertex_loss():
     )
     with pytest.raises(ValueError, match="`worst_case\\(method='exact'\\)` needs a time-invariant closed loop"):
         nx.worst_case(game, es, W, method="exact")
+
+
+def test_exact_loss_takes_the_initial_conditions_as_one_object():
+    game, law = quadratic(), integral_play()
+    law0 = np.array([[0.1], [0.2]])
+    by_keywords = nx.exact_loss(game, law, x0=X0, law0=law0)
+    by_object = nx.exact_loss(game, law, initial=nx.InitialConditions(x=X0, law=law0))
+    assert float(by_object.c) == float(by_keywords.c)
+    np.testing.assert_array_equal(by_object.m, by_keywords.m)
+    with pytest.raises(ValueError, match="`initial.w` is not used here"):
+        nx.exact_loss(game, law, initial=nx.InitialConditions(w=np.zeros((2, 1))))
