@@ -4,7 +4,7 @@ on every graph of a family), in fixed-size chunks, with per-trajectory status.""
 import dataclasses
 import os
 import time
-from typing import Any, Optional, Union
+from typing import Any, NamedTuple, Optional, Union
 
 import diffrax
 import equinox as eqx
@@ -24,6 +24,7 @@ from ._montecarlo_result import MonteCarloResult
 from ._network import GraphSchedule, LinkFailures, resolve_network
 from ._noise import Noise
 from ._noise_statistics import from_chunks
+from ._options import initial_conditions, InitialConditions, step_size_options
 from ._progress import progress_bar, Stopwatch
 from ._sets import Ball, Box, live_entries, RandomGraphs, sample_w
 from ._sharding import gather_chunks, num_local_devices, owned_chunks, process_layout
@@ -76,6 +77,8 @@ def montecarlo(
     adaptive: Optional[bool] = None,
     burn_in: Optional[RealScalarLike] = None,
     communication: Any = None,
+    initial: Optional[InitialConditions] = None,
+    stepsize_controller: Optional[diffrax.AbstractStepSizeController] = None,
 ) -> MonteCarloResult:
     """Run the closed loop of `game` and `agents` from `n` disturbances $w(0) \\in
     \\mathcal{W}$ (and on a family of graphs), and report every trajectory.
@@ -155,6 +158,9 @@ def montecarlo(
       at a zero disturbance estimate, $\\xi_i(0) = -K_i v_i^{r-1}(0)$, as in
       `simulate`. `law0`: a law other than the paper's starts from it (see
       `simulate`).
+    - `initial`: these initial conditions as one `nejax.InitialConditions` (fields
+      `x`, `v`, `xi`, `estimates`, `law`), as for `simulate`; its `w` must be left
+      out, since `W` gives every trajectory's $w(0)$.
     - `x_star`: the Nash equilibrium (default `game.nash_equilibrium()`); with
       `params`, one per parameter set, shape `(P, *profile)`.
     - `params`: a batch of game parameters, a pytree like `game.params` whose
@@ -190,13 +196,121 @@ def montecarlo(
       `nejax.EventTriggered`), as for `simulate`: each trajectory is solved on its own
       (`method` `"auto"` or `"vmap"`), and `MonteCarloResult.messages` counts every
       agent's broadcasts in every trajectory.
+    - `stepsize_controller`: the step rule as a diffrax controller, instead of
+      `rtol`, `atol` and `adaptive`: `diffrax.PIDController(rtol=..., atol=...)`
+      (its tolerances only, as for `simulate`) or `diffrax.ConstantStepSize()`, a
+      fixed step: for the nominal ODE the step `dt` (which must then be given), with
+      `noise` or `plant_disturbance` `adaptive=False` (the step `dt0`).
 
     **Returns:** a `MonteCarloResult`; `.summary()` gives quantiles, the worst $w(0)$
     and graph, and the fraction converged. A failing trajectory (diverged, step
     budget exhausted) is reported in its `status`, never dropped.
     """
     start = time.perf_counter()
+    initial = initial_conditions(
+        initial, with_w=False, x0=x0, v0=v0, xi0=xi0, estimates0=estimates0, law0=law0
+    )
     loop = ClosedLoop(game, agents)  # checks the types and sizes of game and agents
+    options = _checked_options(
+        method=method, t1=t1, tol=tol, num_saves=num_saves, rtol=rtol, atol=atol,
+        max_steps=max_steps, dt=dt, accuracy=accuracy, divergence_bound=divergence_bound,
+        solver=solver, keep_ne_error=keep_ne_error, progress=progress,
+        max_linear_size=max_linear_size, chunk_size=chunk_size, devices=devices, key=key,
+        noise=noise, plant_disturbance=plant_disturbance, adaptive=adaptive,
+        stepsize_controller=stepsize_controller,
+    )
+    run = _checked_run(
+        game, agents, loop, options, initial, W=W, n=n, key=key, graphs=graphs, params=params,
+        x_star=x_star, communication=communication, noise=noise,
+        plant_disturbance=plant_disturbance, dt0=dt0, burn_in=burn_in,
+        checkpoint=checkpoint,
+    )
+    # Everything above is a host-side check; from here on, things are traced.
+    return _result(run, start)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Options:
+    """`montecarlo`'s options, checked on the host."""
+
+    t1: float
+    tol: float
+    num_saves: int
+    method: str  # as asked; `Problem.method` is the one chosen
+    solver: diffrax.AbstractSolver
+    rtol: float
+    atol: float
+    adaptive: Optional[bool]  # of a noisy run (`nejax._perturbed`)
+    dt: Optional[float]  # the fixed step of the ODE path
+    accuracy: Optional[float]
+    max_steps: int
+    divergence_bound: Optional[float]
+    max_linear_size: int
+    chunk_size: Optional[int]
+    num_devices: int
+    keep_ne_error: bool
+    progress: bool
+    key_data: Any  # the checked `key`, or None
+
+
+class _GraphFamily(NamedTuple):
+    """The `graphs` argument resolved: its `mode` (none, fixed, stacked, random,
+    schedule or failures), a representative graph (trajectory 0's for a time-varying
+    network) and the key of random graphs or failure histories."""
+
+    graphs: Any  # as given
+    mode: str
+    representative: Optional[Graph]
+    key: Optional[np.ndarray]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Samples:
+    """Where the trajectories' $w(0)$ come from: an explicit array, or `n` draws
+    from the set `W` (of the exosystem states `shape`, live entries `live`)."""
+
+    W: Any
+    explicit: Optional[np.ndarray]
+    n: int
+    key_data: Any
+    shape: tuple
+    live: Any
+
+    def draw(self) -> np.ndarray:
+        if self.explicit is not None:
+            return self.explicit
+        # Trajectory i's w(0) from fold_in(fold_in(key, 0), i).
+        return sample_w(self.W, self.key_data, self.n, self.shape, self.live, salt=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """A run's arguments, checked on the host: what its `Problem` is built from, where
+    its $w(0)$ come from and where its chunks are kept."""
+
+    game: Game
+    agents: Agents
+    initial: InitialConditions
+    params: Any
+    x_star: Any
+    options: _Options
+    family: _GraphFamily
+    samples: _Samples
+    perturbation: Any  # `nejax._perturbed.Perturbation`, or None
+    communication: Any  # resolved (`nejax._communication`), or None
+    checkpoint_dir: Any
+
+
+def _checked_options(
+    *, method, t1, tol, num_saves, rtol, atol, max_steps, dt, accuracy,
+    divergence_bound, solver, keep_ne_error, progress, max_linear_size, chunk_size,
+    devices, key, noise, plant_disturbance, adaptive, stepsize_controller,
+) -> _Options:
+    """`montecarlo`'s options, checked, the step rule from `stepsize_controller` and
+    the keyword forms."""
+    rtol, atol, adaptive = _step_size(
+        stepsize_controller, rtol, atol, adaptive, dt, noise, plant_disturbance
+    )
     method = check.choice("method", method, METHODS)
     t1 = check.positive("t1", t1)
     tol = check.positive("tol", tol)
@@ -214,110 +328,202 @@ def montecarlo(
             "`method='batched'` with an implicit solver would build one Jacobian for "
             "the whole batch; use `method='vmap'` (or an explicit solver)."
         )
-    keep_ne_error = check.boolean("keep_ne_error", keep_ne_error)
-    progress = check.boolean("progress", progress)
-    max_linear_size = check.integer("max_linear_size", max_linear_size, minimum=0)
     if chunk_size is not None:
         chunk_size = check.integer("chunk_size", chunk_size, minimum=1)
-    num_dev = num_local_devices(devices)
+    return _Options(
+        t1=t1, tol=tol, num_saves=num_saves, method=method, solver=solver, rtol=rtol,
+        atol=atol, adaptive=adaptive, dt=dt, accuracy=accuracy, max_steps=max_steps,
+        divergence_bound=divergence_bound,
+        max_linear_size=check.integer("max_linear_size", max_linear_size, minimum=0),
+        chunk_size=chunk_size, num_devices=num_local_devices(devices),
+        keep_ne_error=check.boolean("keep_ne_error", keep_ne_error),
+        progress=check.boolean("progress", progress),
+        key_data=None if key is None else check.prng_key("key", key),
+    )
 
-    key_data = None if key is None else check.prng_key("key", key)
-    mode, rep_graph, graph_key = _graph_family(graphs, game, key_data, t1)
-    if dt is not None and mode in ("schedule", "failures"):
+
+def _step_size(controller, rtol, atol, adaptive, dt, noise, plant_disturbance):
+    """`(rtol, atol, adaptive)` from `stepsize_controller` and the keyword forms
+    (`nejax._options.step_size_options`): the nominal ODE's fixed step is `dt`, a
+    noisy run's is `adaptive=False`."""
+    rtol, atol, adaptive = step_size_options(
+        controller, rtol=rtol, atol=atol, adaptive=adaptive,
+        default_rtol=1e-6, default_atol=1e-8,  # montecarlo's defaults
+    )
+    if controller is None or noise is not None or plant_disturbance is not None:
+        return rtol, atol, adaptive
+    if not adaptive and dt is None:
+        raise ValueError(
+            "`stepsize_controller=diffrax.ConstantStepSize()`: the fixed step of the "
+            "nominal ODE is `dt`; pass `dt=...` (small enough to resolve the loop's "
+            "fastest mode)."
+        )
+    if adaptive and dt is not None:
+        raise ValueError(
+            "`dt` fixes the step, but `stepsize_controller` is a "
+            "`diffrax.PIDController` (an adaptive step); give one of them."
+        )
+    return rtol, atol, None  # what the keyword form passes: `dt` is the step rule
+
+
+def _checked_run(
+    game, agents, loop, options, initial, *, W, n, key, graphs, params, x_star,
+    communication, noise, plant_disturbance, dt0, burn_in, checkpoint,
+) -> _Run:
+    """The run's graphs, communication, noise and plant disturbance and its $w(0)$,
+    checked before anything runs."""
+    family = _graph_family(graphs, game, options.key_data, options.t1)
+    if options.dt is not None and family.mode in ("schedule", "failures"):
         raise ValueError(
             "`dt`: a fixed step would step across the switches of the time-varying "
             "`graphs`; drop `dt` (the adaptive step steps to every switch)."
         )
-    talk = _communication(communication, game, agents, rep_graph, t1, method, noise, plant_disturbance, dt)
+    talk = _communication(
+        communication, game, agents, family.representative, options.t1, options.method,
+        noise, plant_disturbance, options.dt,
+    )
     # Noise and disturbance-model mismatch (`nejax._perturbed`): checked here too.
     pert = _perturbation(
-        game, agents, rep_graph, noise, key_data, plant_disturbance, adaptive, dt0,
-        burn_in, t1, method,
+        game, agents, family.representative, noise, options.key_data,
+        plant_disturbance, options.adaptive, dt0, burn_in, options.t1, options.method,
     )
-    w_shape = (game.num_agents, loop.plant.exosystem_size)
+    samples = _samples(loop, pert, W, n, key, options.key_data)
+    return _Run(
+        game=game, agents=agents, initial=initial, params=params, x_star=x_star,
+        options=options, family=family, samples=samples, perturbation=pert,
+        communication=talk,
+        checkpoint_dir=None if checkpoint is None else prepare_folder(checkpoint, "checkpoint"),
+    )
+
+
+def _samples(loop: ClosedLoop, pert, W, n, key, key_data) -> _Samples:
+    """Where the $w(0)$ come from, checked: `W` holds states of the agents' exosystems,
+    or of the plant's with a mismatched `plant_disturbance` (none for a callable
+    d(t))."""
+    w_shape = (loop.game.num_agents, loop.plant.exosystem_size)
     w_live = live_entries(loop.plant.exosystem_sizes, w_shape[1])
     if pert is not None and pert.mismatch:
-        w_shape = (game.num_agents, pert.plant.state_size)
+        w_shape = (loop.game.num_agents, pert.plant.state_size)
         w_live = live_entries(pert.plant.sizes, w_shape[1])
     if pert is not None and pert.plant.function is not None:
         explicit, n = _no_disturbance_states(W, n, w_shape)
     else:
         explicit, n = _disturbances(W, n, key, w_shape)
-    checkpoint_dir = None if checkpoint is None else prepare_folder(checkpoint, "checkpoint")
+    return _Samples(W, explicit, n, key_data, w_shape, w_live)
 
-    # Everything above is a host-side check; from here on, things are traced.
-    proc, nproc = process_layout()
-    show = progress and proc == 0
+
+def _result(run: _Run, start: float) -> MonteCarloResult:
+    """Build the run's `Problem`, solve its chunks and assemble the result."""
+    options, n = run.options, run.samples.n
+    proc, _ = process_layout()
+    show = options.progress and proc == 0
     # The bar exists from here, so that its clock includes the Nash equilibrium and
     # the compilation.
     bar = progress_bar(total=n, unit="traj", desc="montecarlo", enabled=show)
     watch = Stopwatch("nejax.montecarlo", "a chunk", enabled=show, write=bar.write)
     try:
         with watch:
-            problem, rep_loop, chunk_size = _problem(
-                game, agents, graphs, mode, rep_graph, graph_key, params, x_star, x0,
-                v0, xi0, estimates0, law0, n=n, chunk_size=chunk_size, num_devices=num_dev,
-                t1=t1, num_saves=num_saves, tol=tol, method=method, solver=solver,
-                rtol=rtol, atol=atol, dt=dt, max_steps=max_steps,
-                divergence_bound=divergence_bound, max_linear_size=max_linear_size,
-                perturbation=pert, communication=talk,
-            )
+            problem, rep_loop, chunk_size = _problem(run)
             bar.set_description(f"montecarlo ({problem.method})")
-            if explicit is None:
-                # Trajectory i's w(0) from fold_in(fold_in(key, 0), i).
-                w_all = sample_w(W, key_data, n, w_shape, w_live, salt=0)
-            else:
-                w_all = explicit
+            w_all = run.samples.draw()
             step = _step_summary(problem)
-            if accuracy is not None and problem.method in ("batched", "vmap"):
-                problem, step = _match_accuracy(problem, w_all, n, chunk_size, accuracy)
-            ckpt = None
-            if checkpoint_dir is not None:
-                run = dict(
-                    n=n, chunk_size=chunk_size, num_devices=num_dev,
-                    keep_ne_error=keep_ne_error,
+            if options.accuracy is not None and problem.method in ("batched", "vmap"):
+                problem, step = _match_accuracy(
+                    problem, w_all, n, chunk_size, options.accuracy
                 )
-                ckpt = Checkpoint(
-                    checkpoint_dir,
-                    _fingerprint(rep_loop, problem, w_all, run),
-                    _chunk_layout(problem, chunk_size, keep_ne_error),
-                    description=dict(run, method=problem.method, t1=t1, num_saves=num_saves),
-                )
-            chunks = _run_chunks(problem, w_all, n, chunk_size, keep_ne_error, ckpt, bar)
+            ckpt = _checkpoint(run, rep_loop, problem, w_all, chunk_size)
+            chunks = _run_chunks(
+                problem, w_all, n, chunk_size, options.keep_ne_error, ckpt, bar
+            )
     finally:
         bar.close()
     return _assemble(
-        problem, chunks, n, chunk_size, w_all, graphs, graph_key,
+        problem, chunks, n, chunk_size, w_all, run.family.graphs, run.family.key,
         time.perf_counter() - start, step,
     )
 
 
-def _problem(
-    game, agents, graphs, mode, rep_graph, graph_key, params, x_star, x0, v0, xi0,
-    estimates0, law0, *, n, chunk_size, num_devices, t1, num_saves, tol, method, solver,
-    rtol, atol, max_steps, divergence_bound, max_linear_size, perturbation=None, dt=None,
-    communication=None,
-) -> tuple[Problem, ClosedLoop, int]:
+def _checkpoint(run: _Run, rep_loop, problem, w_all, chunk_size) -> Optional[Checkpoint]:
+    """The run's `Checkpoint` (its chunks' folder and fingerprint), or None."""
+    if run.checkpoint_dir is None:
+        return None
+    options = run.options
+    fingerprinted = dict(
+        n=run.samples.n, chunk_size=chunk_size, num_devices=options.num_devices,
+        keep_ne_error=options.keep_ne_error,
+    )
+    return Checkpoint(
+        run.checkpoint_dir,
+        _fingerprint(rep_loop, problem, w_all, fingerprinted),
+        _chunk_layout(problem, chunk_size, options.keep_ne_error),
+        description=dict(
+            fingerprinted, method=problem.method, t1=options.t1,
+            num_saves=options.num_saves,
+        ),
+    )
+
+
+def _problem(run: _Run) -> tuple[Problem, ClosedLoop, int]:
     """The `Problem` of a run (Nash equilibria found, strategy chosen) and its chunk
     size."""
-    rep_loop = ClosedLoop(game, agents, rep_graph)
+    game, options, initial = run.game, run.options, run.initial
+    rep_loop = ClosedLoop(game, run.agents, run.family.representative)
     template = rep_loop.initial_state(
-        x0, v0=v0, xi0=xi0, estimates0=estimates0, law0=law0
+        initial.x, v0=initial.v, xi0=initial.xi, estimates0=initial.estimates,
+        law0=initial.law,
     )
     require_finite_field(rep_loop, template)
     dtype = template.actions.dtype
-    param_batch, x_stars = _parameter_sweep(game, params, x_star, dtype)
+    param_batch, x_stars = _parameter_sweep(game, run.params, run.x_star, dtype)
     x_star = game.to_profile(x_stars[0])
+    method = _strategy(run, rep_loop, template)
+    chunk_size = _chunk_size(method, run.samples.n, options)
+
+    def put(value):
+        return None if value is None else check.to_device(value, dtype)
+
+    problem = Problem(
+        game=game,
+        agents=run.agents,
+        **_graph_fields(run.family, options.t1, dtype),
+        param_batch=param_batch,
+        template=template,
+        x_stars=x_stars,
+        ts=put(np.linspace(0.0, options.t1, options.num_saves)),
+        tol=put(options.tol),
+        method=method,
+        solver=options.solver,
+        rtol=put(options.rtol),
+        atol=put(options.atol),
+        max_steps=options.max_steps,
+        num_devices=options.num_devices,
+        divergence_bound=put(options.divergence_bound),
+        check_domain=method != "linear" or has_domain(game, x_star, template),
+        perturbation=run.perturbation,
+        dt=put(options.dt),
+        **_communication_fields(run.communication),
+    )
+    return problem, rep_loop, chunk_size
+
+
+def _strategy(run: _Run, rep_loop: ClosedLoop, template) -> str:
+    """The integration strategy of the run (`Problem.method`)."""
+    if run.communication is not None:  # one segmented solve per trajectory
+        return "vmap"
+    if run.perturbation is not None:  # one SDE (or mismatched ODE) per trajectory
+        return "sde" if run.perturbation.noise is not None else "vmap"
+    options = run.options
     state_size = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(template))
-    if communication is not None:  # one segmented solve per trajectory
-        method = "vmap"
-    elif perturbation is None:
-        method = resolve_method(
-            method, rep_loop, template, solver, state_size, max_linear_size,
-            fixed_step=dt is not None,
-        )
-    else:  # one SDE (or mismatched ODE) per trajectory: see `_perturbation`
-        method = "sde" if perturbation.noise is not None else "vmap"
+    return resolve_method(
+        options.method, rep_loop, template, options.solver, state_size,
+        options.max_linear_size, fixed_step=options.dt is not None,
+    )
+
+
+def _chunk_size(method: str, n: int, options: _Options) -> int:
+    """Trajectories per compiled call: `chunk_size`, or the default for `method`,
+    rounded up to the devices."""
+    chunk_size, num_devices = options.chunk_size, options.num_devices
     if chunk_size is None:
         # A size that does not depend on `n` (once `n` reaches it), so that runs of
         # any length share one compiled chunk; the last chunk is padded.
@@ -333,45 +539,35 @@ def _problem(
             f"{nproc} processes but only {num_chunks} chunk(s); lower `chunk_size` to at "
             f"most {max(1, n // nproc)}."
         )
-    problem = Problem(
-        game=game,
-        agents=agents,
-        graph=(
-            with_canonical_edges(graphs)
-            if mode in ("fixed", "stacked")
-            else rep_graph if mode == "schedule"
-            else graphs if mode == "failures"
-            else None
-        ),
+    return chunk_size
+
+
+def _graph_fields(family: _GraphFamily, t1: float, dtype) -> dict:
+    """The `Problem` fields of the graph family."""
+    mode, graphs = family.mode, family.graphs
+    if mode in ("fixed", "stacked"):
+        graph = with_canonical_edges(graphs)
+    else:
+        graph = {"schedule": family.representative, "failures": graphs}.get(mode)
+    return dict(
+        graph=graph,
         failure_capacity=graphs.capacity(t1) if mode == "failures" else 0,
         graph_mode=mode,
         edge_probability=check.to_device(
             graphs.edge_probability if mode == "random" else 0.0, dtype
         ),
-        graph_key=None if graph_key is None else jnp.asarray(graph_key),
-        param_batch=param_batch,
-        template=template,
-        x_stars=x_stars,
-        ts=check.to_device(np.linspace(0.0, t1, num_saves), dtype),
-        tol=check.to_device(tol, dtype),
-        method=method,
-        solver=solver,
-        rtol=check.to_device(rtol, dtype),
-        atol=check.to_device(atol, dtype),
-        max_steps=max_steps,
-        num_devices=num_devices,
-        divergence_bound=None
-        if divergence_bound is None
-        else check.to_device(divergence_bound, dtype),
-        check_domain=method != "linear" or has_domain(game, x_star, template),
-        perturbation=perturbation,
-        dt=None if dt is None else check.to_device(dt, dtype),
-        communication=None if communication is None else communication[0],
+        graph_key=None if family.key is None else jnp.asarray(family.key),
+    )
+
+
+def _communication_fields(talk) -> dict:
+    """The `Problem` fields of the communication model (`nejax._communication`)."""
+    return dict(
+        communication=None if talk is None else talk[0],
         # No message times are kept, so periods and thresholds share one program.
         message_capacity=0,
-        event_triggered=False if communication is None else communication[2],
+        event_triggered=False if talk is None else talk[2],
     )
-    return problem, rep_loop, chunk_size
 
 
 # On CPU a batched chunk of 64 trajectories had 1.7-1.8x the throughput of 1024
@@ -705,11 +901,11 @@ def _parameter_sweep(game: Game, params, x_star, dtype):
     return like, jnp.stack(stars).astype(dtype)
 
 
-def _graph_family(graphs, game: Game, key_data, t1: float):
-    """`(mode, representative graph, random-graph key)` of the `graphs` argument (for
-    a time-varying network: its form over $[0, t_1]$, trajectory 0's history)."""
+def _graph_family(graphs, game: Game, key_data, t1: float) -> _GraphFamily:
+    """The `graphs` argument resolved (for a time-varying network: its form over
+    $[0, t_1]$, trajectory 0's history)."""
     if graphs is None:
-        return "none", None, None
+        return _GraphFamily(graphs, "none", None, None)
     if isinstance(graphs, (GraphSchedule, LinkFailures)):
         if graphs.num_nodes != game.num_agents:
             raise ValueError(
@@ -717,14 +913,14 @@ def _graph_family(graphs, game: Game, key_data, t1: float):
                 f"the game has {game.num_agents} agents; use graphs with one node per agent."
             )
         if isinstance(graphs, GraphSchedule):
-            return "schedule", graphs.resolve(0.0, t1), None
+            return _GraphFamily(graphs, "schedule", graphs.resolve(0.0, t1), None)
         if key_data is None:
             raise ValueError(
                 "`key` is required with `LinkFailures`; pass `key=jax.random.key(0)`."
             )
         failure_key = np.asarray(jax.random.fold_in(key_data, 3)).astype(np.uint32)
         rep = resolve_network(graphs, 0.0, t1, key_data)
-        return "failures", rep, failure_key
+        return _GraphFamily(graphs, "failures", rep, failure_key)
     if isinstance(graphs, RandomGraphs):
         if key_data is None:
             raise ValueError(
@@ -733,7 +929,7 @@ def _graph_family(graphs, game: Game, key_data, t1: float):
         graph_key = np.concatenate(
             [np.asarray(jax.random.fold_in(key_data, 1)), [game.num_agents]]
         ).astype(np.uint32)
-        return "random", Graph.ring(game.num_agents), graph_key
+        return _GraphFamily(graphs, "random", Graph.ring(game.num_agents), graph_key)
     if not isinstance(graphs, Graph):
         raise TypeError(
             "`graphs` must be None, a `nejax.Graph`, a stacked `Graph` "
@@ -743,8 +939,8 @@ def _graph_family(graphs, game: Game, key_data, t1: float):
         raise ValueError("`graphs` must be one graph or a stacked batch (`Graph.stack`).")
     check_graphs(graphs, game.num_agents)
     if graphs.adjacency.ndim == 2:
-        return "fixed", graphs, None
-    return "stacked", Graph(np.asarray(graphs.adjacency)[0]), None
+        return _GraphFamily(graphs, "fixed", graphs, None)
+    return _GraphFamily(graphs, "stacked", Graph(np.asarray(graphs.adjacency)[0]), None)
 
 
 def _chunk(problem: Problem, w_all, lo, hi, chunk_size, maps) -> dict[str, np.ndarray]:

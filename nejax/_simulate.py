@@ -1,6 +1,7 @@
 """`simulate`: integrate a closed loop with diffrax."""
 
 import dataclasses
+import functools
 from typing import Any, Optional
 
 import diffrax
@@ -26,6 +27,7 @@ from ._graph import Graph
 from ._law import AbstractLaw
 from ._network import GraphSchedule, LinkFailures, resolve_network
 from ._noise import Noise
+from ._options import initial_conditions, InitialConditions, step_size_options
 from ._program import program
 from ._progress import announce_compilation, compile_in_background, Stopwatch
 from ._solution import (
@@ -68,6 +70,8 @@ def simulate(
     plant_disturbance: Any = None,
     adaptive: Optional[bool] = None,
     communication: Any = None,
+    initial: Optional[InitialConditions] = None,
+    stepsize_controller: Optional[diffrax.AbstractStepSizeController] = None,
 ) -> Solution:
     """Simulate the closed loop of `game` and `agents` from $t_0$ to $t_1$.
 
@@ -89,6 +93,9 @@ def simulate(
       list of `N` arrays of sizes $q_i$ (padded for you).
     - `law0`: the initial conditions of a law other than the paper's (its
       `nejax.AbstractLaw.init` reads them; `xi0` and `estimates0` are the paper's).
+    - `initial`: the initial conditions as one `nejax.InitialConditions`, whose
+      fields `x`, `v`, `xi`, `estimates`, `w`, `law` are `x0`, `v0`, `xi0`,
+      `estimates0`, `w0`, `law0`; a value given both ways is a `ValueError`.
     - `t0`: the initial time.
     - `ts`: save times (default `num_saves` equally spaced times in $[t_0, t_1]$).
     - `solver`: any diffrax solver (default `diffrax.Tsit5()`, which every scenario
@@ -132,6 +139,14 @@ def simulate(
     - `adaptive`: with `noise` or `plant_disturbance`, `True` for a PID-controlled
       step (`rtol`, `atol`; for SDEs read the caveats in `nejax._perturbed`), `False`
       for a fixed step; default: fixed with noise, adaptive without.
+    - `stepsize_controller`: the step rule as a diffrax controller, instead of
+      `rtol`, `atol` and `adaptive`: `diffrax.PIDController(rtol=..., atol=...)`
+      (its tolerances only; another field, e.g. `pcoeff`, is a `ValueError`: nejax
+      sets the jump times of a switching graph itself), or, with `noise` or
+      `plant_disturbance`, `diffrax.ConstantStepSize()` (`adaptive=False`: the step
+      is `dt0` or the rule of `nejax._perturbed`). The nominal loop has no fixed
+      step: `ConstantStepSize` without `noise` or `plant_disturbance` is a
+      `ValueError`.
 
     - `communication`: how often the agents broadcast over the graph: `None`
       (default) continuously, as in the paper; `nejax.Sampled(h)` at a period,
@@ -145,58 +160,190 @@ def simulate(
     structure and solver; `jax.jit`, `jax.vmap` (over `w0`, `x0`, graphs) and
     `jax.grad` (through `agents.K`, `agents.coefficients`) all work.
     """
+    initial = initial_conditions(
+        initial, with_w=True, x0=x0, v0=v0, xi0=xi0, estimates0=estimates0, w0=w0,
+        law0=law0,
+    )
+    rtol, atol, adaptive = _step_size(
+        stepsize_controller, rtol, atol, adaptive, noise, plant_disturbance
+    )
     span_traced = is_traced((t0, t1))
     t0, t1 = check.time_span(t0, t1)
-    if isinstance(graph, (GraphSchedule, LinkFailures)):
-        if span_traced:
-            raise ValueError(
-                "`t0` and `t1` must be concrete with a time-varying `graph`: its "
-                "switching times are listed over the horizon before the solve."
-            )
-        failure_key = key
-        if isinstance(graph, LinkFailures) and noise is None:
-            key = None  # the key drew the failures; no Brownian motion
-        graph = resolve_network(graph, float(t0), float(t1), failure_key)
+    graph, key = _network(graph, key, noise, t0, t1, span_traced)
     loop = ClosedLoop(game, agents, graph)
-    talk = None
-    if communication is not None:
-        if span_traced:
-            raise ValueError(
-                "`t0` and `t1` must be concrete with `communication`: the message "
-                "buffers are sized over the horizon before the solve."
-            )
-        talk = resolve_communication(communication, loop, float(t0), float(t1))
-        if talk is not None and (
-            noise is not None or plant_disturbance is not None or key is not None
-        ):
-            raise ValueError(
-                "`communication` with `noise`, `plant_disturbance` or `key` is not "
-                "supported: broadcast noise is white in continuous time, and a held "
-                "sample of white noise has no finite variance; simulate the noisy loop "
-                "with continuous communication, or the sampled loop without noise."
-            )
+    talk = _communication(
+        communication, loop, t0, t1, span_traced, noise, plant_disturbance, key
+    )
+    settings = _checked_settings(
+        t0, t1, span_traced, ts=ts, num_saves=num_saves, rtol=rtol, atol=atol,
+        dt0=dt0, max_steps=max_steps, solver=solver, adjoint=adjoint, throw=throw,
+        progress=progress, divergence_bound=divergence_bound, noisy=noise is not None,
+    )
+    y0, solve, start = _start(
+        loop, initial, noise=noise, key=key, plant_disturbance=plant_disturbance,
+        adaptive=adaptive,
+    )
+    if x_star is not None:
+        x_star = equilibrium_or_given(game, x_star, y0.actions.dtype)
+    settings = settings.on_device(y0.actions.dtype)
+    if talk is not None:
+        return _simulate_communicating(loop, y0, x_star, talk, settings)
+    return _simulate_continuous(solve, loop, start, y0, x_star, settings)
+
+
+def _step_size(controller, rtol, atol, adaptive, noise, plant_disturbance):
+    """`(rtol, atol, adaptive)` from `stepsize_controller` and the keyword forms
+    (`nejax._options.step_size_options`); the nominal loop has no fixed step."""
+    rtol, atol, adaptive = step_size_options(
+        controller, rtol=rtol, atol=atol, adaptive=adaptive,
+        default_rtol=1e-8, default_atol=1e-8,  # simulate's defaults
+    )
+    if controller is None or noise is not None or plant_disturbance is not None:
+        return rtol, atol, adaptive
+    if not adaptive:
+        raise ValueError(
+            "`stepsize_controller=diffrax.ConstantStepSize()`: `nejax.simulate` solves "
+            "the nominal closed loop (no `noise`, no `plant_disturbance`) with an "
+            "adaptive step only; pass `diffrax.PIDController(rtol=..., atol=...)`, or "
+            "take a fixed step with `nejax.montecarlo(..., dt=...)`."
+        )
+    return rtol, atol, None  # what the keyword form passes: the step is adaptive
+
+
+def _network(graph, key, noise, t0, t1, span_traced):
+    """`(graph, key)`, a time-varying `graph` resolved over $[t_0, t_1]$ (a
+    `nejax.LinkFailures` draws its history from `key`)."""
+    if not isinstance(graph, (GraphSchedule, LinkFailures)):
+        return graph, key
+    if span_traced:
+        raise ValueError(
+            "`t0` and `t1` must be concrete with a time-varying `graph`: its "
+            "switching times are listed over the horizon before the solve."
+        )
+    failure_key = key
+    if isinstance(graph, LinkFailures) and noise is None:
+        key = None  # the key drew the failures; no Brownian motion
+    return resolve_network(graph, float(t0), float(t1), failure_key), key
+
+
+def _communication(communication, loop, t0, t1, span_traced, noise, plant_disturbance, key):
+    """The resolved communication model (`nejax._communication`), or None for
+    continuous broadcasts."""
+    if communication is None:
+        return None
+    if span_traced:
+        raise ValueError(
+            "`t0` and `t1` must be concrete with `communication`: the message "
+            "buffers are sized over the horizon before the solve."
+        )
+    talk = resolve_communication(communication, loop, float(t0), float(t1))
+    if talk is not None and (
+        noise is not None or plant_disturbance is not None or key is not None
+    ):
+        raise ValueError(
+            "`communication` with `noise`, `plant_disturbance` or `key` is not "
+            "supported: broadcast noise is white in continuous time, and a held "
+            "sample of white noise has no finite variance; simulate the noisy loop "
+            "with continuous communication, or the sampled loop without noise."
+        )
+    return talk
+
+
+@dataclasses.dataclass(frozen=True)
+class _Settings:
+    """The checked options of one solve: its times, tolerances and bound (host values,
+    then arrays of the state's dtype: `on_device`) and its structure."""
+
+    t0: Any
+    t1: Any
+    ts: Any  # the save times, or where `relative` fractions of [t0, t1]
+    relative: bool
+    rtol: Any
+    atol: Any
+    dt0: Any
+    divergence_bound: Any
+    solver: diffrax.AbstractSolver
+    adjoint: diffrax.AbstractAdjoint
+    max_steps: int
+    throw: bool
+    progress: bool
+    check_span: bool  # `t0`, `t1` traced: the program checks them
+
+    def on_device(self, dtype) -> "_Settings":
+        """The values as arrays of `dtype`: data of the program, so that one
+        compilation serves them all (the step `dt0` included)."""
+
+        def put(value):
+            return None if value is None else check.to_device(value, dtype)
+
+        names = ("t0", "t1", "ts", "rtol", "atol", "dt0", "divergence_bound")
+        return dataclasses.replace(self, **{k: put(getattr(self, k)) for k in names})
+
+    def traced(self, loop: ClosedLoop, start, x_star) -> bool:
+        """Whether the solve runs inside a user's `jit`, `vmap` or `grad`."""
+        return is_traced((loop, start, self.t0, self.t1, self.ts, x_star, self.dt0))
+
+    def solve(self, solve, loop, start, x_star, *, traced: bool, background=False):
+        """`solve` (`_solve` or `nejax._perturbed.simulate_solve`) from `start`, or
+        with `background` its compilation in a thread (`compile_in_background`)."""
+        args = (loop, start, self.t0, self.t1, self.ts, x_star, self.dt0, self.rtol,
+                self.atol, self.divergence_bound)
+        options = dict(
+            solver=self.solver,
+            max_steps=self.max_steps,
+            adjoint=self.adjoint,
+            # Outside jit a failure is raised here, on the host: a program without
+            # diffrax's runtime-error callback can be kept in the compilation cache.
+            throw=self.throw and traced,
+            relative=self.relative,
+            check_span=self.check_span,
+        )
+        if background:
+            return compile_in_background(solve, *args, **options)
+        return solve(*args, **options)
+
+
+def _checked_settings(
+    t0, t1, span_traced, *, ts, num_saves, rtol, atol, dt0, max_steps, solver, adjoint,
+    throw, progress, divergence_bound, noisy,
+) -> _Settings:
+    """`simulate`'s solve options, checked on the host."""
     if ts is None:
         num_saves = check.integer("num_saves", num_saves, minimum=2)
     elif not is_traced(ts):
         ts = check.save_times(ts, t0, t1)
     rtol, atol = check.tolerances(rtol, atol)
     max_steps = check.integer("max_steps", max_steps, minimum=1)
-    solver = check.solver(solver) or (
-        diffrax.ShARK() if noise is not None else diffrax.Tsit5()
-    )
+    solver = check.solver(solver) or (diffrax.ShARK() if noisy else diffrax.Tsit5())
     adjoint = check.adjoint(adjoint) or diffrax.RecursiveCheckpointAdjoint()
     if dt0 is not None and not is_traced(dt0):
         dt0 = check.positive("dt0", dt0)
     throw = check.boolean("throw", throw)
     progress = check.boolean("progress", progress)
     divergence_bound = check.optional_positive("divergence_bound", divergence_bound)
+    relative = ts is None
+    return _Settings(
+        t0=t0, t1=t1, ts=np.linspace(0.0, 1.0, num_saves) if relative else ts,
+        relative=relative, rtol=rtol, atol=atol, dt0=dt0,
+        divergence_bound=divergence_bound, solver=solver, adjoint=adjoint,
+        max_steps=max_steps, throw=throw, progress=progress, check_span=span_traced,
+    )
+
+
+def _start(
+    loop: ClosedLoop, initial: InitialConditions, *, noise, key, plant_disturbance,
+    adaptive,
+):
+    """`(y0, solve, start)`: the initial `LoopState`, the program that solves the run
+    (`_solve`, or `nejax._perturbed.simulate_solve` with noise or a plant disturbance)
+    and what it starts from."""
     # Noise and disturbance-model mismatch (`nejax._perturbed`), checked before
     # anything compiles; `pert` is None for the nominal loop.
     pert = perturbed.perturbation(
         loop, noise=noise, key=key, plant_disturbance=plant_disturbance,
         adaptive=adaptive,
     )
-    w_plant = None
+    w0, w_plant = initial.w, None
     if pert is not None:
         w0, w_plant = perturbed.plant_state(pert, w0, loop)
     elif key is not None:
@@ -204,108 +351,79 @@ def simulate(
             "`key` draws the Brownian motion of a noisy run, but no `noise` was given; "
             "pass `noise=nejax.Noise(...)` or drop `key`."
         )
-    y0 = loop.initial_state(x0, v0=v0, xi0=xi0, estimates0=estimates0, w0=w0, law0=law0)
-    require_finite_field(loop, y0)
-    dtype = y0.actions.dtype
-    if x_star is not None:
-        x_star = equilibrium_or_given(game, x_star, dtype)
-    if ts is None:
-        ts, relative = np.linspace(0.0, 1.0, num_saves), True
-    else:
-        relative = False
-    t0, t1, ts = (check.to_device(v, dtype) for v in (t0, t1, ts))
-    rtol, atol = check.to_device(rtol, dtype), check.to_device(atol, dtype)
-    solve, start = _solve, y0
-    if pert is not None:
-        w_plant = y0.exosystem if w_plant is None else check.to_device(w_plant, dtype)
-        solve, start = perturbed.simulate_solve, (y0, pert, w_plant)
-    if dt0 is not None:  # the step is data: one compilation for every step
-        dt0 = check.to_device(dt0, dtype)
-    if divergence_bound is not None:
-        divergence_bound = check.to_device(divergence_bound, dtype)
-    solve_args = (loop, start, t0, t1, ts)
-    traced = is_traced((loop, start, t0, t1, ts, x_star, dt0))
-    solve_options = dict(
-        solver=solver,
-        max_steps=max_steps,
-        adjoint=adjoint,
-        # Outside jit a failure is raised here, on the host: a program without
-        # diffrax's runtime-error callback can be kept in the compilation cache.
-        throw=throw and traced,
-        relative=relative,
-        check_span=span_traced,
+    y0 = loop.initial_state(
+        initial.x, v0=initial.v, xi0=initial.xi, estimates0=initial.estimates, w0=w0,
+        law0=initial.law,
     )
-    if talk is not None:
-        return _simulate_communicating(
-            loop, y0, t0, t1, ts, x_star, rtol, atol, divergence_bound, talk,
-            solver=solver, max_steps=max_steps, relative=relative, throw=throw,
-            traced=traced, progress=progress,
-        )
-    with Stopwatch("nejax.simulate", "the closed loop", enabled=progress) as watch:
+    require_finite_field(loop, y0)
+    if pert is None:
+        return y0, _solve, y0
+    dtype = y0.actions.dtype
+    w_plant = y0.exosystem if w_plant is None else check.to_device(w_plant, dtype)
+    return y0, perturbed.simulate_solve, (y0, pert, w_plant)
+
+
+def _simulate_continuous(solve, loop, start, y0, x_star, settings: _Settings) -> Solution:
+    """The run with continuous communication, `x*` found first where not given."""
+    traced = settings.traced(loop, start, x_star)
+    run = functools.partial(settings.solve, solve, loop, start, traced=traced)
+    with Stopwatch("nejax.simulate", "the closed loop", enabled=settings.progress) as watch:
         if x_star is None:
             # Newton starts from the initial actions, which checks the costs there.
             # Meanwhile the closed loop compiles in the background (XLA releases the
             # GIL), for an x* of the same shape.
             background = None
             if not traced:
-                dummy = check.to_device(np.zeros(game.profile_shape), dtype)
-                background = compile_in_background(
-                    solve, *solve_args, dummy, dt0, rtol, atol, divergence_bound,
-                    **solve_options,
-                )
-            x_star = nash_equilibrium(game, _initial_actions(game, y0))
+                dummy = np.zeros(loop.game.profile_shape)
+                background = run(check.to_device(dummy, y0.actions.dtype), background=True)
+            x_star = nash_equilibrium(loop.game, _initial_actions(loop.game, y0))
             if background is not None:
                 background.join()
-            fields, _ = solve(
-                *solve_args, x_star, dt0, rtol, atol, divergence_bound, **solve_options
-            )
+            fields, _ = run(x_star)
         else:
-            fields, x0_ok = solve(
-                *solve_args, x_star, dt0, rtol, atol, divergence_bound, **solve_options
-            )
+            fields, x0_ok = run(x_star)
             if not traced and not bool(x0_ok):
                 raise ValueError(
                     "`x0`: the costs or their gradients are not finite at the initial "
                     "actions; start inside the cost's domain."
                 )
         solution = solution_from_plain(fields)
-        if progress:
+        if settings.progress:
             jax.block_until_ready(solution)
-    return _finished(solution, watch, throw=throw and not traced, progress=progress)
+    return _finished(solution, watch, settings, traced)
 
 
-def _simulate_communicating(
-    loop, y0, t0, t1, ts, x_star, rtol, atol, divergence_bound, talk, *, solver,
-    max_steps, relative, throw, traced, progress,
-) -> Solution:
+def _simulate_communicating(loop, y0, x_star, talk, settings: _Settings) -> Solution:
+    """The run with sampled or event-triggered broadcasts (`nejax._communication`)."""
     schedule, capacity, event_triggered = talk
-    game = loop.game
-    with Stopwatch("nejax.simulate", "the closed loop", enabled=progress) as watch:
+    s, game = settings, loop.game
+    traced = s.traced(loop, y0, x_star)
+    with Stopwatch("nejax.simulate", "the closed loop", enabled=s.progress) as watch:
         if x_star is None:
             x_star = nash_equilibrium(game, _initial_actions(game, y0))
         fields, messages, times = communicating_solve(
-            loop, y0, t0, t1, ts, x_star, rtol, atol, divergence_bound, schedule,
-            solver=solver, max_steps=max_steps, capacity=capacity,
-            event_triggered=event_triggered, relative=relative,
+            loop, y0, s.t0, s.t1, s.ts, x_star, s.rtol, s.atol, s.divergence_bound,
+            schedule, solver=s.solver, max_steps=s.max_steps, capacity=capacity,
+            event_triggered=event_triggered, relative=s.relative,
         )
         solution = solution_from_plain(fields)
         solution = dataclasses.replace(
             solution, messages=messages, broadcast_times=times
         )
-        if progress:
+        if s.progress:
             jax.block_until_ready(solution)
-    return _finished(solution, watch, throw=throw and not traced, progress=progress)
+    return _finished(solution, watch, s, traced)
 
 
-def _finished(solution: Solution, watch: Stopwatch, *, throw: bool, progress: bool):
-    """`solution`, or the error for a failed solve when `throw`; says when the run
-    compiled nothing."""
-    if throw and not bool(solution.succeeded):
+def _finished(solution: Solution, watch: Stopwatch, settings: _Settings, traced: bool):
+    """`solution`, or outside `jit` with `throw` the error for a failed solve; says
+    when the run compiled nothing."""
+    if settings.throw and not traced and not bool(solution.succeeded):
         raise RuntimeError(
             f"simulate: the solve failed ({solution.status}); raise `max_steps`, loosen "
             "`rtol`/`atol`, or pass `throw=False` to get the `Solution` with its status."
         )
-    if progress and not watch.announced:
+    if settings.progress and not watch.announced:
         watch.say(f"ran in {watch.run_s:.2f} s (compiled already)")
     return solution
 
@@ -337,14 +455,7 @@ def _solve(
     """The solution (`solution_to_plain`), and whether the costs and their gradients
     are finite at the initial actions."""
     announce_compilation()
-    if check_span:
-        t1 = eqx.error_if(
-            t1,
-            ~(jnp.isfinite(t0) & jnp.isfinite(t1) & (t1 > t0)),
-            "simulate: `t0` and `t1` must be finite with `t1` > `t0`.",
-        )
-    if relative:
-        ts = t0 + ts * (t1 - t0)
+    t1, ts = _horizon(t0, t1, ts, relative=relative, check_span=check_span)
     bound = None
     if divergence_bound is not None:
         bound = divergence_bound * (state_scale(y0) + jnp.max(jnp.abs(x_star)))
@@ -353,15 +464,7 @@ def _solve(
     # entry, as the `LoopState`; its program is smaller: one array per stage, not
     # five).
     flat0, unravel = ravel_pytree(y0)
-    event = None
-    if conditions is not None:
-        left, beyond = conditions
-        event = diffrax.Event(
-            (
-                lambda t, y, args, **kw: left(unravel(y)),
-                lambda t, y, args, **kw: beyond(unravel(y)),
-            )
-        )
+    event = _stop_event(conditions, unravel)
 
     def field(t, y, args):
         return ravel_pytree(loop.vector_field(t, unravel(y)))[0]
@@ -388,3 +491,31 @@ def _solve(
         outcome=outcome,
     )
     return solution_to_plain(solution), x0_ok
+
+
+def _horizon(t0, t1, ts, *, relative, check_span):
+    """`(t1, ts)` in the program: `t1` checked where the span is traced, `ts` in
+    absolute time."""
+    if check_span:
+        t1 = eqx.error_if(
+            t1,
+            ~(jnp.isfinite(t0) & jnp.isfinite(t1) & (t1 > t0)),
+            "simulate: `t0` and `t1` must be finite with `t1` > `t0`.",
+        )
+    if relative:
+        ts = t0 + ts * (t1 - t0)
+    return t1, ts
+
+
+def _stop_event(conditions, unravel) -> Optional[diffrax.Event]:
+    """The `diffrax.Event` of `stop_conditions` (left the domain, diverged) on the
+    flat state, or None without them."""
+    if conditions is None:
+        return None
+    left, beyond = conditions
+    return diffrax.Event(
+        (
+            lambda t, y, args, **kw: left(unravel(y)),
+            lambda t, y, args, **kw: beyond(unravel(y)),
+        )
+    )

@@ -370,3 +370,76 @@ def test_accuracy_chooses_a_tolerance_whose_error_is_the_one_asked(
     # The pilot's own estimate of the error is the error.
     np.testing.assert_allclose(res.step["measured_error"], error, rtol=0.2)
     assert _run(sensor, method="batched").step == {"rtol": 1e-6, "atol": 1e-8}
+
+
+def _traces():
+    from nejax import _program
+
+    return sum(s.traces for s in _program.statistics().values())
+
+
+def _assert_same_results(a, b):
+    a, b = (eqx.tree_at(lambda r: r.wall_time, r, 0.0) for r in (a, b))
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        assert jnp.array_equal(x, y, equal_nan=True)
+
+
+def test_option_objects_are_the_keyword_forms():
+    """`initial=` and `stepsize_controller=` give the keyword forms' results bit for
+    bit, from the programs compiled for them: nothing is traced or compiled again."""
+    import diffrax
+    from helpers import COMPILES
+
+    x0 = np.array([[0.2], [-0.1]])
+    tight = dict(rtol=1e-7, atol=1e-9)
+    forms = [  # (keyword form, object form)
+        (dict(x0=x0, xi0="zero_estimate", **tight),
+         dict(initial=nx.InitialConditions(x=x0, xi="zero_estimate"),
+              stepsize_controller=diffrax.PIDController(**tight))),
+        (dict(x0=x0, dt=0.05),
+         dict(initial=nx.InitialConditions(x=x0), dt=0.05,
+              stepsize_controller=diffrax.ConstantStepSize())),
+        (dict(noise=nx.Noise(gradient=0.05), adaptive=False),
+         dict(noise=nx.Noise(gradient=0.05), stepsize_controller=diffrax.ConstantStepSize())),
+    ]
+    common = dict(n=4, method="auto", keep_ne_error=True)
+    for keyword_form, object_form in forms:
+        keywords = tiny_run(**common, **keyword_form)
+        traces = _traces()
+        with COMPILES as compiled:
+            objects = tiny_run(**common, **object_form)
+        assert compiled.count == 0 and _traces() == traces, keyword_form
+        _assert_same_results(objects, keywords)
+    assert keywords.method == "sde"
+
+
+def _montecarlo_option_errors():
+    import diffrax
+
+    pid = diffrax.PIDController(rtol=1e-6, atol=1e-8)
+    x0 = np.zeros((2, 1))
+    return [
+        (dict(stepsize_controller=diffrax.ConstantStepSize()), ValueError,
+         "the fixed step of the nominal ODE is `dt`; pass `dt=...`"),
+        (dict(stepsize_controller=pid, dt=0.1, method="vmap"), ValueError,
+         "`dt` fixes the step, but `stepsize_controller` is a `diffrax.PIDController`"),
+        (dict(initial=nx.InitialConditions(w=np.zeros((2, 1)))), ValueError,
+         "`initial.w` is not used here: this tool draws"),
+        (dict(x0=x0, initial=nx.InitialConditions(x=x0)), ValueError,
+         "the initial x is given twice, as `x0` and as `initial.x`"),
+        (dict(initial=[x0]), TypeError, "`initial` must be a `nejax.InitialConditions`, got list"),
+        (dict(stepsize_controller=diffrax.ConstantStepSize), TypeError,
+         "must be an instance.*not the class `ConstantStepSize`"),
+        (dict(stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8, pcoeff=0.3)),
+         ValueError, "not its `pcoeff`"),
+        (dict(stepsize_controller=pid, rtol=1e-3), ValueError, "the tolerances are given twice"),
+        (dict(stepsize_controller=pid, adaptive=True, noise=nx.Noise(gradient=0.1)),
+         ValueError, "`adaptive` and `stepsize_controller` both choose the step"),
+    ]
+
+
+@pytest.mark.parametrize("kwargs, error, match", _montecarlo_option_errors())
+def test_option_objects_are_checked(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        tiny_run(**kwargs)

@@ -380,3 +380,93 @@ def test_vmap_and_grad_over_game_parameters():
     e = jnp.array([0.0, h])
     fd = (final_actions(prices[0] + e)[0] - final_actions(prices[0] - e)[0]) / (2 * h)
     np.testing.assert_allclose(g[1], fd, rtol=1e-5)
+
+
+def _traces():
+    from nejax import _program
+
+    return sum(s.traces for s in _program.statistics().values())
+
+
+def _same_arrays(a, b) -> bool:
+    leaves_a, leaves_b = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b) and all(
+        bool(jnp.array_equal(x, y, equal_nan=True)) for x, y in zip(leaves_a, leaves_b)
+    )
+
+
+def test_option_objects_are_the_keyword_forms():
+    """`initial=` and `stepsize_controller=` give the keyword forms' solution bit for
+    bit, from the program compiled for them: nothing is traced or compiled again."""
+    import diffrax
+
+    agents = _agents(1)
+    keywords = _run(agents, GRAPH0, W0[1], x0=-X0, xi0="zero_estimate")
+    opts = dict(graph=GRAPH0, t1=T1, num_saves=NUM_SAVES, x_star=X_STAR)
+    everything = nx.InitialConditions(x=-X0, w=W0[1], xi="zero_estimate")
+    controller = diffrax.PIDController(rtol=RTOL, atol=ATOL)
+    traces = _traces()
+    events, listener = _count_compiles()
+    try:
+        objects = nx.simulate(
+            GAME, agents, initial=everything, stepsize_controller=controller, **opts
+        )
+        mixed = nx.simulate(
+            GAME, agents, initial=nx.InitialConditions(x=-X0, xi="zero_estimate"),
+            w0=W0[1], rtol=RTOL, atol=ATOL, **opts,
+        )
+    finally:
+        _stop_counting(listener)
+    assert events == [] and _traces() == traces
+    assert _same_arrays(objects, keywords) and _same_arrays(mixed, keywords)
+    # Not a comparison that cannot fail: another initial state differs.
+    assert not _same_arrays(_run(agents, GRAPH0, W0[1], x0=X0), keywords)
+
+
+def test_a_constant_step_size_is_the_fixed_step_of_a_noisy_run():
+    import diffrax
+
+    agents = _agents(1)
+    opts = dict(t1=2.0, num_saves=5, x0=X0, w0=W0[0], x_star=X_STAR, dt0=0.01,
+                noise=nx.Noise(gradient=0.05), key=jax.random.PRNGKey(1))
+    keywords = nx.simulate(GAME, agents, adaptive=False, **opts)
+    traces = _traces()
+    events, listener = _count_compiles()
+    try:
+        constant = nx.simulate(
+            GAME, agents, stepsize_controller=diffrax.ConstantStepSize(), **opts
+        )
+    finally:
+        _stop_counting(listener)
+    assert events == [] and _traces() == traces
+    assert _same_arrays(constant, keywords)
+    assert float(constant.stats["dt"]) == 0.01
+
+
+def _option_errors():
+    import diffrax
+
+    pid = diffrax.PIDController(rtol=1e-6, atol=1e-8)
+    return [
+        (dict(x0=X0, initial=nx.InitialConditions(x=X0)), ValueError,
+         "the initial x is given twice, as `x0` and as `initial.x`"),
+        (dict(initial={"x": X0}), TypeError,
+         "`initial` must be a `nejax.InitialConditions`, got dict"),
+        (dict(stepsize_controller=diffrax.PIDController), TypeError,
+         "must be an instance.*not the class `PIDController`"),
+        (dict(stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8, pcoeff=0.3)),
+         ValueError, "not its `pcoeff`"),
+        (dict(stepsize_controller=pid, rtol=1e-4), ValueError,
+         "the tolerances are given twice"),
+        (dict(stepsize_controller=pid, adaptive=True), ValueError,
+         "`adaptive` and `stepsize_controller` both choose the step"),
+        (dict(stepsize_controller=diffrax.ConstantStepSize()), ValueError,
+         "solves the nominal closed loop .* with an adaptive step only; pass "
+         "`diffrax.PIDController"),
+    ]
+
+
+@pytest.mark.parametrize("kwargs, error, match", _option_errors())
+def test_option_objects_are_checked(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        nx.simulate(GAME, _agents(1), t1=1.0, **kwargs)
