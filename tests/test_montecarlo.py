@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -379,10 +380,14 @@ def _traces():
 
 
 def _assert_same_results(a, b):
-    a, b = (eqx.tree_at(lambda r: r.wall_time, r, 0.0) for r in (a, b))
-    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
-    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-        assert jnp.array_equal(x, y, equal_nan=True)
+    for field in dataclasses.fields(a):
+        if field.name == "wall_time":
+            continue
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        assert jax.tree_util.tree_structure(x) == jax.tree_util.tree_structure(y)
+        for u, v in zip(jax.tree_util.tree_leaves(x), jax.tree_util.tree_leaves(y)):
+            same = u == v if isinstance(u, str) else jnp.array_equal(u, v, equal_nan=True)
+            assert same, field.name
 
 
 def test_option_objects_are_the_keyword_forms():
