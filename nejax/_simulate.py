@@ -283,7 +283,7 @@ class _Settings:
         """Whether the solve runs inside a user's `jit`, `vmap` or `grad`."""
         return is_traced((loop, start, self.t0, self.t1, self.ts, x_star, self.dt0))
 
-    def solve(self, solve, loop, start, x_star, *, traced: bool, background=False):
+    def call(self, solve, loop, start, x_star, *, traced: bool, background=False):
         """`solve` (`_solve` or `nejax._perturbed.simulate_solve`) from `start`, or
         with `background` its compilation in a thread (`compile_in_background`)."""
         args = (loop, start, self.t0, self.t1, self.ts, x_star, self.dt0, self.rtol,
@@ -366,7 +366,7 @@ def _start(
 def _simulate_continuous(solve, loop, start, y0, x_star, settings: _Settings) -> Solution:
     """The run with continuous communication, `x*` found first where not given."""
     traced = settings.traced(loop, start, x_star)
-    run = functools.partial(settings.solve, solve, loop, start, traced=traced)
+    run = functools.partial(settings.call, solve, loop, start, traced=traced)
     with Stopwatch("nejax.simulate", "the closed loop", enabled=settings.progress) as watch:
         if x_star is None:
             # Newton starts from the initial actions, which checks the costs there.
