@@ -53,6 +53,11 @@ def initial_conditions(
     """Merge `initial` with the keyword forms (`x0=...`, ...) into one
     `InitialConditions`; a value given both ways, or a `w` where the tool draws
     $w(0)$ itself (`with_w=False`), is a `ValueError`."""
+    if initial is InitialConditions:
+        raise TypeError(
+            "`initial` must be an instance, e.g. `nejax.InitialConditions(x=x0)`, not "
+            "the class `nejax.InitialConditions`."
+        )
     if initial is not None and not isinstance(initial, InitialConditions):
         raise TypeError(
             "`initial` must be a `nejax.InitialConditions`, got "
@@ -109,6 +114,13 @@ def step_size_options(
         )
     if isinstance(stepsize_controller, diffrax.ConstantStepSize):
         return rtol, atol, False
+    if isinstance(stepsize_controller, diffrax.ClipStepSizeController):
+        # What `diffrax.PIDController(..., jump_ts=...)` (or `step_ts`) builds.
+        raise ValueError(
+            "`stepsize_controller`: nejax takes the tolerances (`rtol`, `atol`) of a "
+            "`diffrax.PIDController`, not `jump_ts`/`step_ts` (nejax sets the jump "
+            "times of switching graphs itself); leave those out."
+        )
     if not isinstance(stepsize_controller, diffrax.PIDController):
         raise TypeError(
             "`stepsize_controller` must be a `diffrax.PIDController` or a "
@@ -125,17 +137,15 @@ def step_size_options(
     changed = [
         name
         for name in ("pcoeff", "icoeff", "dcoeff", "dtmin", "dtmax", "force_dtmin",
-                     "factormin", "factormax", "safety", "error_order", "norm",
-                     "step_ts", "jump_ts")
+                     "factormin", "factormax", "safety", "error_order", "norm")
         if hasattr(plain, name)
         and not _same(getattr(stepsize_controller, name), getattr(plain, name))
     ]
     if changed:
         raise ValueError(
             "`stepsize_controller`: nejax takes the tolerances (`rtol`, `atol`) of a "
-            f"`diffrax.PIDController`, not its {', '.join(f'`{n}`' for n in changed)} "
-            "(nejax sets the jump times of switching graphs itself); leave those at "
-            "their defaults."
+            f"`diffrax.PIDController`, not its {', '.join(f'`{n}`' for n in changed)}; "
+            "leave those at their defaults."
         )
     return stepsize_controller.rtol, stepsize_controller.atol, True
 

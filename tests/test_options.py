@@ -52,8 +52,8 @@ def test_a_value_given_twice_is_refused(field, keyword):
 def test_initial_must_be_an_initial_conditions():
     with pytest.raises(TypeError, match="`initial` must be a `nejax.InitialConditions`, got dict"):
         initial_conditions({"x": X0}, with_w=True)
-    with pytest.raises(TypeError, match="`initial` must be a `nejax.InitialConditions`"):
-        initial_conditions(nx.InitialConditions, with_w=True)  # the class
+    with pytest.raises(TypeError, match="`initial` must be an instance, e.g. `nejax.InitialConditions\\(x=x0\\)`, not the class"):
+        initial_conditions(nx.InitialConditions, with_w=True)
 
 
 @pytest.mark.parametrize("form", ["object", "keyword"])
@@ -120,4 +120,12 @@ def test_tolerances_given_twice_are_refused(given):
 def test_other_pid_fields_are_refused(field, value):
     controller = diffrax.PIDController(rtol=1e-4, atol=1e-6, **{field: value})
     with pytest.raises(ValueError, match=f"not its `{field}`.*leave those at their defaults"):
+        step_size_options(controller, **STEP)
+
+
+@pytest.mark.parametrize("field", ["jump_ts", "step_ts"])
+def test_jump_and_step_times_are_refused(field):
+    # diffrax builds a `ClipStepSizeController` around the PID controller for these.
+    controller = diffrax.PIDController(rtol=1e-4, atol=1e-6, **{field: [0.5]})
+    with pytest.raises(ValueError, match="not `jump_ts`/`step_ts` \\(nejax sets the jump times"):
         step_size_options(controller, **STEP)
