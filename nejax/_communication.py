@@ -26,8 +26,10 @@ at most $h \\sup\\|\\dot b\\|$, so over a finite horizon the sampled run approac
 continuous one at first order in $h$ (Gronwall); the tests measure it.
 """
 
+from collections.abc import Callable
+import functools
 import math
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import diffrax
 import equinox as eqx
@@ -274,6 +276,28 @@ class HeldRun(eqx.Module):
     times: Array
 
 
+class _Held(NamedTuple):
+    """What every segment of a held-broadcast run reads (static structure and the
+    run's fixed arrays), passed explicitly to the loop's body."""
+
+    loop: ClosedLoop
+    unravel: Callable
+    schedule: _Schedule
+    conditions: Optional[tuple]
+    ts: Array
+    t1: Array
+    rtol: Array
+    atol: Array
+    solver: diffrax.AbstractSolver
+    max_steps: int
+    capacity: int
+    event_triggered: bool
+
+    @property
+    def num_agents(self) -> int:
+        return self.loop.game.num_agents
+
+
 def held_broadcast_run(
     loop: ClosedLoop,
     y0: LoopState,
@@ -297,31 +321,52 @@ def held_broadcast_run(
     segments statically (reverse-mode differentiable, for `simulate`); `capacity = 0`
     records none and bounds the segments by a traced count, so that periods,
     thresholds and minimum intervals share one program (`montecarlo`)."""
-    n = loop.game.num_agents
     flat0, unravel = ravel_pytree(y0)
+    held = _Held(
+        loop, unravel, schedule, stop_conditions(loop.game, bound), ts, t1, rtol, atol,
+        solver, max_steps, capacity, event_triggered,
+    )
+    held0 = _broadcast(held, t0, flat0)
+    agents = jnp.arange(held.num_agents)
+    init = _initial_carry(held, t0, flat0, held0)
+    segment_limit = _segment_limit(held, t0)
+    running = functools.partial(_running, held, segment_limit)
+    segment = functools.partial(_segment, held, agents)
+    if capacity > 0:
+        final = eqxi.while_loop(
+            running, segment, init, max_steps=segment_limit, kind="checkpointed"
+        )
+    else:
+        final = jax.lax.while_loop(running, segment, init)
+    return _held_run(held, final)
+
+
+def _broadcast(held: _Held, t, flat):
+    return held.loop.broadcast(t, held.unravel(flat))
+
+
+def _excess(held: _Held, t, flat, sent):
+    """Each agent's gap past its threshold, `(N,)`, with `sent` the held broadcasts."""
+    n = held.num_agents
+    b = _broadcast(held, t, flat).reshape(n, -1)
+    gap = jnp.linalg.norm(b - sent.reshape(n, -1), axis=1)
+    level = held.schedule.threshold + held.schedule.relative * jnp.linalg.norm(b, axis=1)
+    return gap - level
+
+
+def _field(held: _Held, t, y, sent):
+    return ravel_pytree(held.loop.vector_field(t, held.unravel(y), broadcasts=sent))[0]
+
+
+def _initial_carry(held: _Held, t0, flat0, held0) -> dict:
+    """The loop's carry at `t0`: every agent has just sent its first message."""
+    n, schedule, ts = held.num_agents, held.schedule, held.ts
     dtype = flat0.dtype
-    conditions = stop_conditions(loop.game, bound)
-
-    def broadcast(t, flat):
-        return loop.broadcast(t, unravel(flat))
-
-    def excess(t, flat, held):
-        """Each agent's gap past its threshold, `(N,)`."""
-        b = broadcast(t, flat).reshape(n, -1)
-        gap = jnp.linalg.norm(b - held.reshape(n, -1), axis=1)
-        level = schedule.threshold + schedule.relative * jnp.linalg.norm(b, axis=1)
-        return gap - level
-
-    def field(t, y, held):
-        return ravel_pytree(loop.vector_field(t, unravel(y), broadcasts=held))[0]
-
-    held0 = broadcast(t0, flat0)
-    agents = jnp.arange(n)
-    times0 = jnp.full((n, max(capacity, 1)), jnp.inf, dtype).at[:, 0].set(t0)
+    times0 = jnp.full((n, max(held.capacity, 1)), jnp.inf, dtype).at[:, 0].set(t0)
     first = jnp.where(schedule.offset > 0, t0 + schedule.offset, t0 + schedule.period)
     saved = ts <= t0
     ys0 = jnp.where(saved[:, None], flat0[None, :], jnp.inf)
-    init = dict(
+    return dict(
         t=t0,
         y=flat0,
         held=held0,
@@ -336,145 +381,181 @@ def held_broadcast_run(
         steps=jnp.zeros((3,), jnp.int32),
         segments=jnp.asarray(0, jnp.int32),
     )
-    num_saves = ts.shape[0]
 
-    # Each segment ends at a message, a save time or a minimum interval's end, so
-    # this many segments cover the horizon; the loop stops at `t1` long before.
-    if capacity > 0:
-        max_segments = num_saves + 2 * n * capacity + 2
+
+def _segment_limit(held: _Held, t0):
+    """How many segments cover the horizon: static with `capacity > 0`, traced else.
+
+    Each segment ends at a message, a save time or a minimum interval's end, so this
+    many segments cover the horizon; the loop stops at `t1` long before."""
+    n, schedule, num_saves = held.num_agents, held.schedule, held.ts.shape[0]
+    if held.capacity > 0:
+        return num_saves + 2 * n * held.capacity + 2
+    span = held.t1 - t0
+    per_agent = jnp.where(
+        jnp.isfinite(schedule.period),
+        jnp.ceil(span / schedule.period),
+        jnp.floor(span / jnp.where(schedule.min_interval > 0, schedule.min_interval, jnp.inf)),
+    )
+    return num_saves + 2 * n * (jnp.max(per_agent) + 2) + 2
+
+
+def _running(held: _Held, segment_limit, c) -> Array:
+    go = (c["t"] < held.t1) & (c["outcome"] == OUTCOME_SUCCESSFUL)
+    return go if held.capacity > 0 else go & (c["segments"] < segment_limit)
+
+
+def _segment(held: _Held, agents, c) -> dict:
+    """One `diffeqsolve` from `c["t"]` to the next communication instant, save time or
+    stop, then the messages sent there."""
+    t_end, eligible = _segment_end(held, c)
+    event = _segment_event(held, eligible, c["held"])
+    sol = _solve_segment(held, c, t_end, event)
+    t_e, y_e = sol.ts[-1], sol.ys[-1]
+    steps, code, outcome = _segment_status(held, c, sol)
+    sends = _senders(held, agents, c, t_e, y_e, sol.event_mask, outcome)
+    return _after_messages(held, agents, c, t_e, y_e, sends, steps, code, outcome)
+
+
+def _segment_end(held: _Held, c):
+    """`(t_end, eligible)`: where the segment ends at the latest, and (event-triggered
+    only, else `None`) which agents may send during it."""
+    t, schedule, ts, num_saves = c["t"], held.schedule, held.ts, held.ts.shape[0]
+    next_save = jnp.where(c["num_saved"] < num_saves, ts[jnp.minimum(c["num_saved"], num_saves - 1)], held.t1)
+    t_end = jnp.minimum(held.t1, next_save)
+    if not held.event_triggered:
+        return jnp.minimum(t_end, jnp.min(c["next"])), None
+    ready_at = c["last"] + schedule.min_interval
+    eligible = ready_at <= t
+    t_end = jnp.minimum(t_end, jnp.min(jnp.where(eligible, jnp.inf, ready_at)))
+    return t_end, eligible
+
+
+def _segment_event(held: _Held, eligible, sent) -> Optional[diffrax.Event]:
+    """The segment's `diffrax.Event`: an eligible agent's threshold crossing (event-
+    triggered), leaving the domain and diverging (with a bound); `None` for neither."""
+    conds = []
+    if held.event_triggered:
+        def trigger(t, y, args, **kwargs):
+            return jnp.max(jnp.where(eligible, _excess(held, t, y, sent), -1.0))
+
+        conds.append(trigger)
+    if held.conditions is not None:
+        left, beyond = held.conditions
+        unravel = held.unravel
+        conds += [
+            lambda t, y, args, **kw: left(unravel(y)),
+            lambda t, y, args, **kw: beyond(unravel(y)),
+        ]
+    if not conds:
+        return None
+    return diffrax.Event(
+        tuple(conds),
+        root_finder=optx.Newton(rtol=1e-12, atol=1e-12) if held.event_triggered else None,
+    )
+
+
+def _solve_segment(held: _Held, c, t_end, event) -> diffrax.Solution:
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(functools.partial(_field, held)),
+        held.solver,
+        c["t"],
+        t_end,
+        None,
+        c["y"],
+        args=c["held"],
+        saveat=diffrax.SaveAt(t1=True),
+        stepsize_controller=diffrax.PIDController(
+            rtol=held.rtol, atol=held.atol, jump_ts=held.loop.jump_ts
+        ),
+        max_steps=held.max_steps,
+        throw=False,
+        event=event,
+    )
+
+
+def _segment_status(held: _Held, c, sol):
+    """`(steps, code, outcome)` after the segment: the summed step counts, diffrax's
+    result code (a solver failure, or the step budget spent) and nejax's outcome."""
+    failed = (sol.result != diffrax.RESULTS.successful) & (
+        sol.result != diffrax.RESULTS.event_occurred
+    )
+    steps = c["steps"] + jnp.stack(
+        [
+            sol.stats["num_steps"],
+            sol.stats["num_accepted_steps"],
+            sol.stats["num_rejected_steps"],
+        ]
+    ).astype(jnp.int32)
+    too_many = steps[0] > held.max_steps
+    code = jnp.where(failed, sol.result._value, 0)
+    code = jnp.where(
+        too_many & ~failed, diffrax.RESULTS.max_steps_reached._value, code
+    ).astype(jnp.int32)
+    outcome = jnp.where(failed | too_many, OUTCOME_SOLVER, OUTCOME_SUCCESSFUL)
+    if held.conditions is not None:
+        left_hit, diverged_hit = sol.event_mask[-2], sol.event_mask[-1]
+        outcome = jnp.where(diverged_hit, OUTCOME_DIVERGED, outcome)
+        outcome = jnp.where(left_hit, OUTCOME_LEFT_DOMAIN, outcome)
+    return steps, code, outcome.astype(jnp.int32)
+
+
+def _senders(held: _Held, agents, c, t_e, y_e, mask, outcome) -> Array:
+    """Who sends at `t_e`, `(N,)` booleans: none after a stop or at `t1`."""
+    schedule = held.schedule
+    if held.event_triggered:
+        ready = c["last"] + schedule.min_interval <= t_e
+        over = _excess(held, t_e, y_e, c["held"])
+        tolerance = 1e-9 * (1.0 + schedule.threshold)
+        sends = ready & (over >= -tolerance)
+        # The agent whose crossing stopped the solve sends, round-off aside.
+        crossing = jnp.argmax(jnp.where(ready, over, -jnp.inf))
+        sends = sends | (mask[0] & (agents == crossing))
     else:
-        span = t1 - t0
-        per_agent = jnp.where(
-            jnp.isfinite(schedule.period),
-            jnp.ceil(span / schedule.period),
-            jnp.floor(span / jnp.where(schedule.min_interval > 0, schedule.min_interval, jnp.inf)),
-        )
-        segment_limit = num_saves + 2 * n * (jnp.max(per_agent) + 2) + 2
+        sends = c["next"] <= t_e
+    return sends & (outcome == OUTCOME_SUCCESSFUL) & (t_e < held.t1)
 
-    def running(c):
-        go = (c["t"] < t1) & (c["outcome"] == OUTCOME_SUCCESSFUL)
-        return go if capacity > 0 else go & (c["segments"] < segment_limit)
 
-    def segment(c):
-        t = c["t"]
-        next_save = jnp.where(c["num_saved"] < num_saves, ts[jnp.minimum(c["num_saved"], num_saves - 1)], t1)
-        t_end = jnp.minimum(t1, next_save)
-        if event_triggered:
-            ready_at = c["last"] + schedule.min_interval
-            eligible = ready_at <= t
-            t_end = jnp.minimum(t_end, jnp.min(jnp.where(eligible, jnp.inf, ready_at)))
-        else:
-            t_end = jnp.minimum(t_end, jnp.min(c["next"]))
-        held = c["held"]
-        conds = []
-        if event_triggered:
-            def trigger(t, y, args, **kwargs):
-                return jnp.max(jnp.where(eligible, excess(t, y, held), -1.0))
+def _after_messages(held: _Held, agents, c, t_e, y_e, sends, steps, code, outcome) -> dict:
+    """The carry at `t_e`: the senders' broadcasts held and their times recorded, the
+    save times passed filled in."""
+    ts, num_saves = held.ts, held.ts.shape[0]
+    b = _broadcast(held, t_e, y_e)
+    shape = (held.num_agents,) + (1,) * (b.ndim - 1)
+    sent = jnp.where(sends.reshape(shape), b, c["held"])
+    slot = jnp.minimum(c["count"], max(held.capacity, 1) - 1)
+    times = c["times"].at[agents, slot].set(
+        jnp.where(sends, t_e, c["times"][agents, slot])
+    )
+    now_saved = (ts <= t_e) & (jnp.arange(num_saves) >= c["num_saved"])
+    ys = jnp.where(now_saved[:, None], y_e[None, :], c["ys"])
+    return dict(
+        t=t_e,
+        y=y_e,
+        held=sent,
+        last=jnp.where(sends, t_e, c["last"]),
+        next=jnp.where(sends, c["next"] + held.schedule.period, c["next"]),
+        count=c["count"] + sends.astype(jnp.int32),
+        times=times,
+        ys=ys,
+        num_saved=jnp.sum(ts <= t_e).astype(jnp.int32),
+        result=code,
+        outcome=outcome,
+        steps=steps,
+        segments=c["segments"] + 1,
+    )
 
-            conds.append(trigger)
-        if conditions is not None:
-            left, beyond = conditions
-            conds += [
-                lambda t, y, args, **kw: left(unravel(y)),
-                lambda t, y, args, **kw: beyond(unravel(y)),
-            ]
-        event = None
-        if conds:
-            event = diffrax.Event(
-                tuple(conds),
-                root_finder=optx.Newton(rtol=1e-12, atol=1e-12) if event_triggered else None,
-            )
-        sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(field),
-            solver,
-            t,
-            t_end,
-            None,
-            c["y"],
-            args=held,
-            saveat=diffrax.SaveAt(t1=True),
-            stepsize_controller=diffrax.PIDController(
-                rtol=rtol, atol=atol, jump_ts=loop.jump_ts
-            ),
-            max_steps=max_steps,
-            throw=False,
-            event=event,
-        )
-        t_e, y_e = sol.ts[-1], sol.ys[-1]
-        mask = sol.event_mask
-        failed = (sol.result != diffrax.RESULTS.successful) & (
-            sol.result != diffrax.RESULTS.event_occurred
-        )
-        steps = c["steps"] + jnp.stack(
-            [
-                sol.stats["num_steps"],
-                sol.stats["num_accepted_steps"],
-                sol.stats["num_rejected_steps"],
-            ]
-        ).astype(jnp.int32)
-        too_many = steps[0] > max_steps
-        code = jnp.where(failed, sol.result._value, 0)
-        code = jnp.where(
-            too_many & ~failed, diffrax.RESULTS.max_steps_reached._value, code
-        ).astype(jnp.int32)
-        outcome = jnp.where(failed | too_many, OUTCOME_SOLVER, OUTCOME_SUCCESSFUL)
-        if conditions is not None:
-            left_hit, diverged_hit = mask[-2], mask[-1]
-            outcome = jnp.where(diverged_hit, OUTCOME_DIVERGED, outcome)
-            outcome = jnp.where(left_hit, OUTCOME_LEFT_DOMAIN, outcome)
-        outcome = outcome.astype(jnp.int32)
-        # Who sends at t_e.
-        if event_triggered:
-            ready = c["last"] + schedule.min_interval <= t_e
-            over = excess(t_e, y_e, held)
-            tolerance = 1e-9 * (1.0 + schedule.threshold)
-            sends = ready & (over >= -tolerance)
-            # The agent whose crossing stopped the solve sends, round-off aside.
-            crossing = jnp.argmax(jnp.where(ready, over, -jnp.inf))
-            sends = sends | (mask[0] & (agents == crossing))
-        else:
-            sends = c["next"] <= t_e
-        sends = sends & (outcome == OUTCOME_SUCCESSFUL) & (t_e < t1)
-        b = broadcast(t_e, y_e)
-        shape = (n,) + (1,) * (b.ndim - 1)
-        held = jnp.where(sends.reshape(shape), b, held)
-        slot = jnp.minimum(c["count"], max(capacity, 1) - 1)
-        times = c["times"].at[agents, slot].set(
-            jnp.where(sends, t_e, c["times"][agents, slot])
-        )
-        now_saved = (ts <= t_e) & (jnp.arange(num_saves) >= c["num_saved"])
-        ys = jnp.where(now_saved[:, None], y_e[None, :], c["ys"])
-        return dict(
-            t=t_e,
-            y=y_e,
-            held=held,
-            last=jnp.where(sends, t_e, c["last"]),
-            next=jnp.where(sends, c["next"] + schedule.period, c["next"]),
-            count=c["count"] + sends.astype(jnp.int32),
-            times=times,
-            ys=ys,
-            num_saved=jnp.sum(ts <= t_e).astype(jnp.int32),
-            result=code,
-            outcome=outcome,
-            steps=steps,
-            segments=c["segments"] + 1,
-        )
 
-    if capacity > 0:
-        final = eqxi.while_loop(
-            running, segment, init, max_steps=max_segments, kind="checkpointed"
-        )
-    else:
-        final = jax.lax.while_loop(running, segment, init)
+def _held_run(held: _Held, final: dict) -> HeldRun:
     stats = dict(
         num_steps=final["steps"][0],
         num_accepted_steps=final["steps"][1],
         num_rejected_steps=final["steps"][2],
-        max_steps=jnp.asarray(max_steps),
+        max_steps=jnp.asarray(held.max_steps),
         num_segments=final["segments"],
     )
     return HeldRun(
-        ys=jax.vmap(unravel)(final["ys"]),
+        ys=jax.vmap(held.unravel)(final["ys"]),
         result=results_from_code(final["result"]),
         outcome=final["outcome"],
         stats=stats,
