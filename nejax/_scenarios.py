@@ -230,44 +230,16 @@ def sensor_network(
     `internal_model`.
     """
     partial = _information(information)
-    if isinstance(order, bool) or order not in (1, 2):
-        raise ValueError(
-            f"`order` must be 1 (velocity-actuated) or 2 (force-actuated), got {order}."
-        )
-    r = np.asarray(references, float)
-    if r.ndim != 2 or r.shape[1] != 2:
-        raise ValueError(f"`references` must have shape (N, 2), got {r.shape}.")
+    r, d = _sensor_inputs(order, references, disturbance)
     n_agents = r.shape[0]
-    d = np.asarray(disturbance, float)
-    if d.shape != (2,):
-        raise ValueError(f"`disturbance` must be a pair (d_x, d_y), got shape {d.shape}.")
     game = Game(sensor_cost, num_agents=n_agents, dim=2, params={"references": r})
-    if partial and graph is None:
-        a = np.zeros((n_agents, n_agents))
-        if n_agents != 5:
-            raise ValueError(
-                f"The default graph has 5 nodes but there are {n_agents} robots; pass "
-                "`graph`."
-            )
-        for i, j in SENSOR_EDGES:
-            a[i, j] = a[j, i] = 1.0
-        graph = Graph(a)
-    if not partial:
-        if graph is not None:
-            raise ValueError(
-                "`graph` is for partial information; pass `information='partial'`."
-            )
+    graph = _scenario_graph(partial, graph, lambda: _sensor_default_graph(n_agents))
     x0 = check.finite_array("x0", r / 2 if x0 is None else x0)
     if x0.shape != (n_agents, 2):
         raise ValueError(f"`x0` must have shape ({n_agents}, 2), got {x0.shape}.")
     exo = constant(2)
-    extra = {"b": float(b)} if order == 2 else {}
-    im = Agents(order=order, disturbance=exo, observer_poles=list(observer_poles), **extra)
-    # The baseline reuses K (unused without internal model) instead of placing poles.
-    K = np.asarray(im.K)[0]
-    gp = Agents(order=order, disturbance=exo, K=K, internal_model=False, **extra)
-    agents = {"disturbance_free": gp, "gradient_play": gp, "internal_model": im}
-    im = im.broadcast(n_agents)
+    agents, K = _sensor_agents(order, b, observer_poles, exo)
+    im = agents["internal_model"].broadcast(n_agents)
     # Order 2 starts at rest, so v^{r-1}(0) = 0; order 1's top state is x itself.
     top = x0 if order == 1 else np.zeros_like(x0)
     xi0 = _initial_observer(im, top)
@@ -277,27 +249,8 @@ def sensor_network(
     x_star = nash_equilibrium(game, x0)
     kind = "velocity" if order == 1 else "force"
     params = {
-        "cost": "J_i(x) = x_i^T x_i + x_i^T r_i + sum_j ||x_i - x_j||^2",
-        "num_agents": n_agents,
-        "references": _tolist(r),
-        "order": order,
-        "information": information,
-        "disturbance": _tolist(d),
-        "S": _tolist(exo.S),
-        "D": _tolist(exo.D),
-        "w0": _tolist(w0),
-        "observer_poles": [float(p) for p in observer_poles],
-        "K": _tolist(K),
-        "b": float(b) if order == 2 else None,
-        "graph": None if graph is None else _tolist(graph.adjacency),
-        "x0": _tolist(x0),
-        "xi0": _tolist(xi0),
-        "estimates0": "1_N (x) x0" if partial else None,
-        "t1": float(t1),
-        "num_saves": int(num_saves),
-        "solver": type(solver or diffrax.Tsit5()).__name__,
-        "rtol": rtol,
-        "atol": atol,
+        **_sensor_record(r, order, information, d, exo, w0, observer_poles, K, b, graph),
+        **_start_and_solve_record(x0, xi0, partial, t1, num_saves, solver, rtol, atol),
     }
     return Scenario(
         name=f"sensor_{kind}_{information}",
@@ -318,6 +271,89 @@ def sensor_network(
         divergence_bound=1e6,
         params=params,
     )
+
+
+def _sensor_inputs(order, references, disturbance) -> tuple[np.ndarray, np.ndarray]:
+    """`(r, d)`: the sensor network's references `(N, 2)` and disturbance `(2,)`,
+    checked with its `order`."""
+    if isinstance(order, bool) or order not in (1, 2):
+        raise ValueError(
+            f"`order` must be 1 (velocity-actuated) or 2 (force-actuated), got {order}."
+        )
+    r = np.asarray(references, float)
+    if r.ndim != 2 or r.shape[1] != 2:
+        raise ValueError(f"`references` must have shape (N, 2), got {r.shape}.")
+    d = np.asarray(disturbance, float)
+    if d.shape != (2,):
+        raise ValueError(f"`disturbance` must be a pair (d_x, d_y), got shape {d.shape}.")
+    return r, d
+
+
+def _sensor_default_graph(n_agents: int) -> Graph:
+    """The ring 1-2-3-4-5-1 with chords 1-3 and 2-4 (`SENSOR_EDGES`)."""
+    a = np.zeros((n_agents, n_agents))
+    if n_agents != 5:
+        raise ValueError(
+            f"The default graph has 5 nodes but there are {n_agents} robots; pass "
+            "`graph`."
+        )
+    for i, j in SENSOR_EDGES:
+        a[i, j] = a[j, i] = 1.0
+    return Graph(a)
+
+
+def _scenario_graph(partial: bool, graph: Optional[Graph], default) -> Optional[Graph]:
+    """The graph of a scenario: `default()` in partial information unless given, and
+    none in full information (where passing one is an error)."""
+    if partial and graph is None:
+        graph = default()
+    if not partial and graph is not None:
+        raise ValueError("`graph` is for partial information; pass `information='partial'`.")
+    return graph
+
+
+def _sensor_agents(order: int, b: float, observer_poles, exo) -> tuple[dict, np.ndarray]:
+    """`(agents, K)`: the robots' agents of every scheme, shared by all robots, and the
+    internal model's observer gain."""
+    extra = {"b": float(b)} if order == 2 else {}
+    im = Agents(order=order, disturbance=exo, observer_poles=list(observer_poles), **extra)
+    # The baseline reuses K (unused without internal model) instead of placing poles.
+    K = np.asarray(im.K)[0]
+    gp = Agents(order=order, disturbance=exo, K=K, internal_model=False, **extra)
+    return {"disturbance_free": gp, "gradient_play": gp, "internal_model": im}, K
+
+
+def _sensor_record(r, order, information, d, exo, w0, observer_poles, K, b, graph) -> dict:
+    """The first entries of the sensor network's `params`: its cost, agents and graph."""
+    return {
+        "cost": "J_i(x) = x_i^T x_i + x_i^T r_i + sum_j ||x_i - x_j||^2",
+        "num_agents": r.shape[0],
+        "references": _tolist(r),
+        "order": order,
+        "information": information,
+        "disturbance": _tolist(d),
+        "S": _tolist(exo.S),
+        "D": _tolist(exo.D),
+        "w0": _tolist(w0),
+        "observer_poles": [float(p) for p in observer_poles],
+        "K": _tolist(K),
+        "b": float(b) if order == 2 else None,
+        "graph": None if graph is None else _tolist(graph.adjacency),
+    }
+
+
+def _start_and_solve_record(x0, xi0, partial, t1, num_saves, solver, rtol, atol) -> dict:
+    """The last entries of a scenario's `params`: its initial state and its solve."""
+    return {
+        "x0": _tolist(x0),
+        "xi0": _tolist(xi0),
+        "estimates0": "1_N (x) x0" if partial else None,
+        "t1": float(t1),
+        "num_saves": int(num_saves),
+        "solver": type(solver or diffrax.Tsit5()).__name__,
+        "rtol": rtol,
+        "atol": atol,
+    }
 
 
 def osnr_cost(i, x, params):
@@ -421,6 +457,83 @@ def osnr(
     """
     partial = _information(information)
     n = check.integer("num_channels", num_channels, minimum=2)
+    a, b, c, n0, m, omegas, Gamma = _osnr_link(n, a, b, c, n0, modulation, omegas, Gamma)
+    P0 = float(P0)
+    x0 = _osnr_initial_powers(n, x0, P0)
+    params = dict(a=a, b=b, c=c, n0=n0, Gamma=Gamma, P0=P0)
+    game = Game(osnr_cost, num_agents=n, dim=1, params=params)
+    x0 = x0[:, None]
+    exos, agents = _osnr_agents(omegas, observer_poles)
+    im = agents["internal_model"]
+    xi0 = _initial_observer(im, x0)
+    w0 = np.stack([[P0, 0.0, P0 * mi] for mi in m])
+    graph = _scenario_graph(
+        partial, graph, lambda: osnr_graph(n, seed=graph_seed, edge_probability=edge_probability)
+    )
+    t1, num_saves = _osnr_horizon(partial, t1, num_saves)
+    x_star = nash_equilibrium(game, x0)
+    params = {
+        **_osnr_record(
+            params, m, omegas, exos, w0, observer_poles, np.asarray(im.K)[:, :, 0],
+            information, graph, graph_seed, edge_probability,
+        ),
+        **_start_and_solve_record(x0[:, 0], xi0, partial, t1, num_saves, solver, rtol, atol),
+    }
+    return Scenario(
+        name=f"osnr_{information}",
+        schemes=("gradient_play", "internal_model"),
+        game=game,
+        agents=agents,
+        graph=graph,
+        x0=_device(x0),
+        xi0=_device(xi0),
+        estimates0=_device(np.tile(x0[None], (n, 1, 1))) if partial else None,
+        w0=_device(w0),
+        x_star=x_star,
+        t1=float(t1),
+        num_saves=int(num_saves),
+        solver=diffrax.Tsit5() if solver is None else solver,
+        rtol=float(rtol),
+        atol=float(atol),
+        divergence_bound=None if partial else 1e6,
+        params=params,
+    )
+
+
+def _osnr_record(
+    link, m, omegas, exos, w0, observer_poles, K, information, graph, graph_seed,
+    edge_probability,
+) -> dict:
+    """The first entries of the OSNR scenario's `params`: its cost and link (`link`,
+    the game's parameters), disturbances, agents and graph."""
+    return {
+        "cost": "J_i(x) = a_i x_i + 1/(P0 - sum_j x_j) - b_i ln(1 + c_i x_i / (n0_i + sum_{j!=i} Gamma_ij x_j))",
+        "time_unit": "100 us",
+        "power_unit": "mW",
+        "num_channels": len(link["a"]),
+        "P0": link["P0"],
+        "a": _tolist(link["a"]),
+        "b": _tolist(link["b"]),
+        "c": _tolist(link["c"]),
+        "n0": _tolist(link["n0"]),
+        "Gamma": _tolist(link["Gamma"]),
+        "modulation": _tolist(m),
+        "omegas": _tolist(omegas),
+        "S": [_tolist(e.S) for e in exos],
+        "D": [_tolist(e.D) for e in exos],
+        "w0": _tolist(w0),
+        "observer_poles": [float(p) for p in observer_poles],
+        "K": _tolist(K),
+        "information": information,
+        "graph": None if graph is None else _tolist(graph.adjacency),
+        "graph_seed": int(graph_seed) if graph is not None else None,
+        "edge_probability": float(edge_probability) if graph is not None else None,
+    }
+
+
+def _osnr_link(n: int, a, b, c, n0, modulation, omegas, Gamma) -> tuple:
+    """`(a, b, c, n0, m, omegas, Gamma)` of an `n`-channel link: the given values
+    (numbers broadcast to all channels) or the defaults, checked for their shapes."""
     i1 = np.arange(1, n + 1, dtype=float)
 
     def vec(name, value, default):
@@ -442,82 +555,37 @@ def osnr(
     Gamma = np.asarray(Gamma, float)
     if Gamma.shape != (n, n):
         raise ValueError(f"`Gamma` must have shape ({n}, {n}), got {Gamma.shape}.")
-    P0 = float(P0)
+    return a, b, c, n0, m, omegas, Gamma
+
+
+def _osnr_agents(omegas, observer_poles) -> tuple[list, dict]:
+    """`(exosystems, agents)`: each channel's pilot tone at its `omegas` entry, and the
+    agents of both schemes (gradient play reuses the internal model's gains)."""
+    exos = [bias_and_tones([float(o)]) for o in omegas]
+    im = Agents(order=1, disturbance=exos, observer_poles=[list(observer_poles)] * len(exos))
+    gp = Agents(order=1, disturbance=exos, K=list(np.asarray(im.K)), internal_model=False)
+    return exos, {"gradient_play": gp, "internal_model": im}
+
+
+def _osnr_initial_powers(n: int, x0, P0: float) -> np.ndarray:
+    """The initial powers `(n,)` (default 0.2 mW each), inside the cost's domain."""
     x0 = np.broadcast_to(np.asarray(0.2 if x0 is None else x0, float), (n,)).copy()
     if not (np.all(x0 > 0) and x0.sum() < P0):
         raise ValueError(
             f"`x0` must lie inside the cost's domain: positive powers with total "
             f"{x0.sum():.4g} < P0 = {P0}; lower the initial powers."
         )
-    params = dict(a=a, b=b, c=c, n0=n0, Gamma=Gamma, P0=P0)
-    game = Game(osnr_cost, num_agents=n, dim=1, params=params)
-    x0 = x0[:, None]
-    exos = [bias_and_tones([float(o)]) for o in omegas]
-    im = Agents(order=1, disturbance=exos, observer_poles=[list(observer_poles)] * n)
-    gp = Agents(order=1, disturbance=exos, K=list(np.asarray(im.K)), internal_model=False)
-    agents = {"gradient_play": gp, "internal_model": im}
-    im = agents["internal_model"]
-    xi0 = _initial_observer(im, x0)
-    w0 = np.stack([[P0, 0.0, P0 * mi] for mi in m])
-    if partial and graph is None:
-        graph = osnr_graph(n, seed=graph_seed, edge_probability=edge_probability)
-    if not partial and graph is not None:
-        raise ValueError("`graph` is for partial information; pass `information='partial'`.")
+    return x0
+
+
+def _osnr_horizon(partial: bool, t1, num_saves) -> tuple:
+    """`(t1, num_saves)`, defaulting to 10 (full) or 100 (partial information) time
+    units, saved 200 or 100 times per unit."""
     if t1 is None:
         t1 = 100.0 if partial else 10.0
     if num_saves is None:
         num_saves = int(round((100 if partial else 200) * t1)) + 1
-    x_star = nash_equilibrium(game, x0)
-    params = {
-        "cost": "J_i(x) = a_i x_i + 1/(P0 - sum_j x_j) - b_i ln(1 + c_i x_i / (n0_i + sum_{j!=i} Gamma_ij x_j))",
-        "time_unit": "100 us",
-        "power_unit": "mW",
-        "num_channels": n,
-        "P0": P0,
-        "a": _tolist(a),
-        "b": _tolist(b),
-        "c": _tolist(c),
-        "n0": _tolist(n0),
-        "Gamma": _tolist(Gamma),
-        "modulation": _tolist(m),
-        "omegas": _tolist(omegas),
-        "S": [_tolist(e.S) for e in exos],
-        "D": [_tolist(e.D) for e in exos],
-        "w0": _tolist(w0),
-        "observer_poles": [float(p) for p in observer_poles],
-        "K": _tolist(np.asarray(im.K)[:, :, 0]),
-        "information": information,
-        "graph": None if graph is None else _tolist(graph.adjacency),
-        "graph_seed": int(graph_seed) if partial else None,
-        "edge_probability": float(edge_probability) if partial else None,
-        "x0": _tolist(x0[:, 0]),
-        "xi0": _tolist(xi0),
-        "estimates0": "1_N (x) x0" if partial else None,
-        "t1": float(t1),
-        "num_saves": int(num_saves),
-        "solver": type(solver or diffrax.Tsit5()).__name__,
-        "rtol": rtol,
-        "atol": atol,
-    }
-    return Scenario(
-        name=f"osnr_{information}",
-        schemes=("gradient_play", "internal_model"),
-        game=game,
-        agents=agents,
-        graph=graph,
-        x0=_device(x0),
-        xi0=_device(xi0),
-        estimates0=_device(np.tile(x0[None], (n, 1, 1))) if partial else None,
-        w0=_device(w0),
-        x_star=x_star,
-        t1=float(t1),
-        num_saves=int(num_saves),
-        solver=diffrax.Tsit5() if solver is None else solver,
-        rtol=float(rtol),
-        atol=float(atol),
-        divergence_bound=None if partial else 1e6,
-        params=params,
-    )
+    return t1, num_saves
 
 
 def osnr_graph(
