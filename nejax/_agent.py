@@ -133,29 +133,10 @@ class Agents(AbstractLaw):
         K: Any = None,
         internal_model: bool = True,
     ):
-        lists = {
-            "order": _per_agent(order, lambda v: np.ndim(v) == 0),
-            "b": _per_agent(b, lambda v: np.ndim(v) == 0),
-            "coefficients": _per_agent(
-                coefficients,
-                lambda v: len(v) == 0 or all(np.ndim(c) == 0 for c in v),
-            ),
-            "disturbance": _per_agent(disturbance, lambda v: isinstance(v, Exosystem)),
-            "observer_poles": _per_agent(
-                observer_poles, lambda v: all(np.ndim(p) == 0 for p in v)
-            ),
-            "K": _per_agent(K, lambda v: _ndim(v) == 2),
-        }
-        lengths = {name: len(v) for name, v in lists.items() if v is not None}
-        if len(set(lengths.values())) > 1:
-            raise ValueError(
-                "Per-agent arguments must all have one entry per agent; got lengths "
-                + ", ".join(f"`{k}`: {n}" for k, n in lengths.items())
-                + "."
-            )
-        n_a = next(iter(lengths.values()), 1)
-        if n_a == 0:
-            raise ValueError("Per-agent arguments must not be empty.")
+        lists, n_a = _per_agent_arguments(
+            order=order, b=b, coefficients=coefficients, disturbance=disturbance,
+            observer_poles=observer_poles, K=K,
+        )
 
         def pick(name, value, i):
             return value if lists[name] is None else lists[name][i]
@@ -164,80 +145,18 @@ class Agents(AbstractLaw):
         for i in range(n_a):
             where = f"agent {i}" if n_a > 1 else "Agents"
             r = check.integer(f"{where}: `order`", pick("order", order, i), minimum=1)
-            bi = pick("b", b, i)
-            ci = pick("coefficients", coefficients, i)
-            if bi is not None and ci is not None:
-                raise ValueError(f"{where}: pass `b` or `coefficients`, not both.")
-            if bi is not None:
-                if r != 2:
-                    raise ValueError(
-                        f"{where}: `b` is the prediction gain of order-2 agents, but the "
-                        f"order is {r}; use `coefficients=[c_1, ..., c_{r - 1}]`."
-                    )
-                ci = [bi]
-            if ci is None:
-                ci = default_coefficients(r)
-            ci = _float_array(f"{where}: `coefficients`", ci).reshape(-1)
-            if not _is_traced(ci):
-                check_prediction_coefficients(r, np.asarray(ci), where)
-            elif ci.shape != (r - 1,):
-                raise ValueError(
-                    f"{where}: an order-{r} agent needs {r - 1} prediction coefficients."
-                )
+            ci = _agent_coefficients(
+                where, r, pick("b", b, i), pick("coefficients", coefficients, i)
+            )
             exo = pick("disturbance", disturbance, i)
-            if exo is not None and not isinstance(exo, Exosystem):
-                raise TypeError(
-                    f"{where}: `disturbance` must be an `nejax.disturbance.Exosystem` "
-                    f"or None, got {type(exo).__name__}."
-                )
-            Ki = pick("K", K, i)
-            poles = pick("observer_poles", observer_poles, i)
-            if exo is None:
-                if Ki is not None or poles is not None:
-                    raise ValueError(
-                        f"{where}: `K` / `observer_poles` need a `disturbance` exosystem."
-                    )
-                Ki = np.zeros((0, 0))
-            elif Ki is not None:
-                if poles is not None:
-                    raise ValueError(f"{where}: pass `K` or `observer_poles`, not both.")
-                Ki = _float_array(f"{where}: `K`", Ki)
-                want = (exo.state_size, exo.output_size)
-                if Ki.shape != want:
-                    raise ValueError(
-                        f"{where}: `K` must have shape (q_i, n_i) = {want} for its "
-                        f"exosystem, got {Ki.shape}."
-                    )
-                if internal_model and not _is_traced((Ki, exo)):
-                    _check_observer(exo, Ki, where)
-            elif not internal_model and poles is None:
-                # Gradient play has no observer, so there is no gain to design.
-                Ki = np.zeros((exo.state_size, exo.output_size))
-            else:
-                if poles is None:
-                    poles = -np.ones(exo.state_size)
-                try:
-                    Ki = observer_gain(exo, poles)
-                except ValueError as error:
-                    raise ValueError(f"{where}: `observer_poles`: {error}") from error
+            Ki = _agent_observer_gain(
+                where, exo, pick("K", K, i), pick("observer_poles", observer_poles, i),
+                internal_model,
+            )
             orders.append(r)
             coeffs.append(ci)
             exos.append(exo)
             gains.append(Ki)
-
-        r_max = max(orders)
-        q = max([e.state_size if e is not None else 0 for e in exos])
-        m = max([e.output_size if e is not None else 0 for e in exos])
-        dtype = jnp.result_type(float)
-        # Padding and stacking in numpy when nothing is traced: each eager `jnp` op
-        # would compile a kernel of its own.
-        xp = jnp if _is_traced((coeffs, gains, exos)) else np
-
-        def array(x):
-            return check.to_device(x, dtype)
-
-        def stack(blocks, rows, cols):
-            return array(xp.stack([_pad2(xp, b, rows, cols) for b in blocks]))
 
         self.orders = tuple(orders)
         self.internal_model = np.asarray(check.boolean("internal_model", internal_model))
@@ -245,13 +164,9 @@ class Agents(AbstractLaw):
             e.output_size if e is not None else 0 for e in exos
         )
         self.exosystem_sizes = tuple(e.state_size if e is not None else 0 for e in exos)
-        self.coefficients = array(
-            xp.stack([xp.pad(c, (0, r_max - 1 - c.shape[0])) for c in coeffs])
+        self.coefficients, self.S, self.D, self.K = _padded_parameters(
+            orders, coeffs, exos, gains
         )
-        empty = np.zeros((0, 0))
-        self.S = stack([e.S if e is not None else empty for e in exos], q, q)
-        self.D = stack([e.D if e is not None else empty for e in exos], m, q)
-        self.K = stack(gains, q, m)
 
     @property
     def num_agents(self) -> int:
@@ -387,6 +302,119 @@ def structural_internal_model(agents: Agents) -> Agents:
             "build the agents inside the transformed function, or close over them."
         )
     return eqx.tree_at(lambda a: a.internal_model, agents, bool(np.asarray(flag)))
+
+
+def _per_agent_arguments(**arguments) -> tuple[dict, int]:
+    """`(lists, N)`: each of `Agents`' per-agent arguments as a list (`None` when
+    shared by all agents) and how many agents they describe (1 when all are shared)."""
+    single = {
+        "order": lambda v: np.ndim(v) == 0,
+        "b": lambda v: np.ndim(v) == 0,
+        "coefficients": lambda v: len(v) == 0 or all(np.ndim(c) == 0 for c in v),
+        "disturbance": lambda v: isinstance(v, Exosystem),
+        "observer_poles": lambda v: all(np.ndim(p) == 0 for p in v),
+        "K": lambda v: _ndim(v) == 2,
+    }
+    lists = {name: _per_agent(arguments[name], single[name]) for name in single}
+    lengths = {name: len(v) for name, v in lists.items() if v is not None}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(
+            "Per-agent arguments must all have one entry per agent; got lengths "
+            + ", ".join(f"`{k}`: {n}" for k, n in lengths.items())
+            + "."
+        )
+    n_a = next(iter(lengths.values()), 1)
+    if n_a == 0:
+        raise ValueError("Per-agent arguments must not be empty.")
+    return lists, n_a
+
+
+def _agent_coefficients(where: str, r: int, bi, ci) -> Array:
+    """One agent's prediction coefficients $c_1, \\dots, c_{r-1}$ from `b` or
+    `coefficients` (default $(s + 1)^{r-1}$), checked when concrete."""
+    if bi is not None and ci is not None:
+        raise ValueError(f"{where}: pass `b` or `coefficients`, not both.")
+    if bi is not None:
+        if r != 2:
+            raise ValueError(
+                f"{where}: `b` is the prediction gain of order-2 agents, but the "
+                f"order is {r}; use `coefficients=[c_1, ..., c_{r - 1}]`."
+            )
+        ci = [bi]
+    if ci is None:
+        ci = default_coefficients(r)
+    ci = _float_array(f"{where}: `coefficients`", ci).reshape(-1)
+    if not _is_traced(ci):
+        check_prediction_coefficients(r, np.asarray(ci), where)
+    elif ci.shape != (r - 1,):
+        raise ValueError(
+            f"{where}: an order-{r} agent needs {r - 1} prediction coefficients."
+        )
+    return ci
+
+
+def _agent_observer_gain(where: str, exo, Ki, poles, internal_model) -> Array:
+    """One agent's observer gain $K_i$: given (checked), designed from its poles
+    (default all $-1$), zeros for gradient play, `(0, 0)` without exosystem."""
+    if exo is not None and not isinstance(exo, Exosystem):
+        raise TypeError(
+            f"{where}: `disturbance` must be an `nejax.disturbance.Exosystem` "
+            f"or None, got {type(exo).__name__}."
+        )
+    if exo is None:
+        if Ki is not None or poles is not None:
+            raise ValueError(
+                f"{where}: `K` / `observer_poles` need a `disturbance` exosystem."
+            )
+        return np.zeros((0, 0))
+    if Ki is not None:
+        if poles is not None:
+            raise ValueError(f"{where}: pass `K` or `observer_poles`, not both.")
+        Ki = _float_array(f"{where}: `K`", Ki)
+        want = (exo.state_size, exo.output_size)
+        if Ki.shape != want:
+            raise ValueError(
+                f"{where}: `K` must have shape (q_i, n_i) = {want} for its "
+                f"exosystem, got {Ki.shape}."
+            )
+        if internal_model and not _is_traced((Ki, exo)):
+            _check_observer(exo, Ki, where)
+        return Ki
+    if not internal_model and poles is None:
+        # Gradient play has no observer, so there is no gain to design.
+        return np.zeros((exo.state_size, exo.output_size))
+    if poles is None:
+        poles = -np.ones(exo.state_size)
+    try:
+        return observer_gain(exo, poles)
+    except ValueError as error:
+        raise ValueError(f"{where}: `observer_poles`: {error}") from error
+
+
+def _padded_parameters(orders, coeffs, exos, gains):
+    """`(coefficients, S, D, K)` of all agents, zero-padded to the largest order,
+    exosystem and disturbance size, and stacked on the device."""
+    r_max = max(orders)
+    q = max([e.state_size if e is not None else 0 for e in exos])
+    m = max([e.output_size if e is not None else 0 for e in exos])
+    dtype = jnp.result_type(float)
+    # Padding and stacking in numpy when nothing is traced: each eager `jnp` op
+    # would compile a kernel of its own.
+    xp = jnp if _is_traced((coeffs, gains, exos)) else np
+
+    def array(x):
+        return check.to_device(x, dtype)
+
+    def stack(blocks, rows, cols):
+        return array(xp.stack([_pad2(xp, b, rows, cols) for b in blocks]))
+
+    coefficients = array(
+        xp.stack([xp.pad(c, (0, r_max - 1 - c.shape[0])) for c in coeffs])
+    )
+    empty = np.zeros((0, 0))
+    S = stack([e.S if e is not None else empty for e in exos], q, q)
+    D = stack([e.D if e is not None else empty for e in exos], m, q)
+    return coefficients, S, D, stack(gains, q, m)
 
 
 def _pad2(xp, x: Array, rows: int, cols: int) -> Array:
