@@ -392,7 +392,7 @@ def run_reproduce(args: argparse.Namespace) -> int:
     claims, 1 otherwise (2 for an unknown scenario name).
     """
     from . import __version__
-    from ._scenarios import get, NAMES
+    from ._scenarios import NAMES
 
     start = time.perf_counter()
     names = list(NAMES) if not args.only else list(dict.fromkeys(args.only))
@@ -413,91 +413,12 @@ def run_reproduce(args: argparse.Namespace) -> int:
     panels = []  # of the NE-error figure, one per scenario that ran
     for k, name in enumerate(names, 1):
         print(f"[{k}/{len(names)}] {name}", flush=True)
-        t_start = time.perf_counter()
         try:
-            watch = Stopwatch("    " + name, "the closed loop", stream=sys.stdout)
-            with watch:
-                scenario = get(name)
-                solutions, runs = {}, {}
-                for scheme in scenario.schemes:
-                    t = time.perf_counter()
-                    sol = scenario.simulate(scheme)
-                    runs[scheme] = _record(sol, scenario.t1)
-                    solutions[scheme] = sol
-                    r = runs[scheme]
-                    print(
-                        f"    {scheme:<17} {r['status']:<12} final NE error "
-                        f"{r['final_ne_error']:.2e}  tail fluctuation "
-                        f"{r['tail_fluctuation']:.2e}  ({time.perf_counter() - t:.1f} s)",
-                        flush=True,
-                    )
-                    if r["status"] != "successful":
-                        failures.append(f"{name}/{scheme}: solver status {r['status']}")
-                offset = None
-                if name.startswith("osnr"):
-                    t = time.perf_counter()
-                    offset = _osnr_offset(scenario, solutions)
-                    print(
-                        f"    gradient play with the bias P0 alone rests "
-                        f"{offset['rest_point_ne_error']:.4f} mW from the NE "
-                        f"({time.perf_counter() - t:.1f} s)",
-                        flush=True,
-                    )
-            graph = None
-            if scenario.graph is not None:
-                graph = {
-                    "adjacency": np.asarray(scenario.graph.adjacency).tolist(),
-                    "lambda2": float(np.asarray(scenario.graph.lambda2)),
-                }
-            summary["scenarios"][name] = {
-                "params": scenario.params,
-                "ne": np.asarray(scenario.x_star).tolist(),
-                "graph": graph,
-                "runs": runs,
-            }
-            if offset is not None:
-                summary["scenarios"][name]["gradient_play_offset"] = offset
-            checks = _checks(name, runs)
-            failures += [f"{name}: check failed: {text}" for text, ok in checks if not ok]
-            rest = None if offset is None else np.asarray(offset["rest_point"])
-            drawing.submit(_figure_job(name, scenario, solutions, out, rest))
-            panels.append(_error_panel(name, solutions))
-            files = _figure_stems(name, scenario.graph is not None)
-            extra = {}
-            if name.startswith("osnr"):
-                extra["max_total_power"] = {
-                    s: float(np.max(np.sum(np.asarray(sol.actions), axis=(1, 2))))
-                    for s, sol in solutions.items()
-                }
-                if scenario.graph is not None:
-                    extra["max_estimated_power"] = {
-                        s: float(np.max(np.sum(np.asarray(sol.estimates), axis=(2, 3))))
-                        for s, sol in solutions.items()
-                    }
-            seconds = time.perf_counter() - t_start
-            report[name] = dict(
-                checks=checks, files=files, seconds=seconds, compile_seconds=watch.compile_s,
-                **extra,
-            )
-            print(
-                f"    {name}: {seconds:.1f} s in all ({watch.compile_s:.1f} s compiling, "
-                f"{watch.run_s:.1f} s simulating); figures "
-                f"{', '.join(f + '.png/.pdf' for f in files)} drawn in the background",
-                flush=True,
-            )
+            _reproduce_scenario(name, out, summary, report, failures, drawing, panels)
         except Exception as error:  # noqa: BLE001 - reported, then the exit code says so
             failures.append(f"{name}: {type(error).__name__}: {error}")
             print(f"    FAILED: {type(error).__name__}: {error}", file=sys.stderr, flush=True)
-    overview = []
-    if panels:
-        drawing.submit((panels, out), _error_figure, name="ne_error")
-        overview.append("ne_error")
-    t_wait = time.perf_counter()
-    for name, error in drawing.wait().items():
-        if error is not None:
-            failures.append(f"{name}: figures: {type(error).__name__}: {error}")
-            print(f"    FAILED: {name} figures: {error}", file=sys.stderr, flush=True)
-    print(f"figures done {time.perf_counter() - t_wait:.1f} s after the last scenario", flush=True)
+    overview = _finish_figures(drawing, panels, out, failures)
     total = time.perf_counter() - start
     (out / "summary.json").write_text(json.dumps(summary, indent=1, allow_nan=True))
     (out / "REPORT.md").write_text(
@@ -508,6 +429,126 @@ def run_reproduce(args: argparse.Namespace) -> int:
         print("nejax reproduce: FAILED:\n  " + "\n  ".join(failures), file=sys.stderr)
         return 1
     return 0
+
+
+def _reproduce_scenario(
+    name: str, out: pathlib.Path, summary: dict, report: dict, failures: list,
+    drawing: "_FigureProcess", panels: list,
+) -> None:
+    """Simulate scenario `name`'s schemes, check them and submit its figures; fills in
+    `summary`, `report`, `failures` and `panels` as it goes (so that what ran before
+    an error is kept)."""
+    from ._scenarios import get
+
+    t_start = time.perf_counter()
+    watch = Stopwatch("    " + name, "the closed loop", stream=sys.stdout)
+    with watch:
+        scenario = get(name)
+        solutions, runs = _run_schemes(name, scenario, failures)
+        offset = _timed_offset(scenario, solutions) if name.startswith("osnr") else None
+    summary["scenarios"][name] = _scenario_summary(scenario, runs, offset)
+    checks = _checks(name, runs)
+    failures.extend(f"{name}: check failed: {text}" for text, ok in checks if not ok)
+    rest = None if offset is None else np.asarray(offset["rest_point"])
+    drawing.submit(_figure_job(name, scenario, solutions, out, rest))
+    panels.append(_error_panel(name, solutions))
+    files = _figure_stems(name, scenario.graph is not None)
+    extra = _largest_powers(scenario, solutions) if name.startswith("osnr") else {}
+    seconds = time.perf_counter() - t_start
+    report[name] = dict(
+        checks=checks, files=files, seconds=seconds, compile_seconds=watch.compile_s,
+        **extra,
+    )
+    print(
+        f"    {name}: {seconds:.1f} s in all ({watch.compile_s:.1f} s compiling, "
+        f"{watch.run_s:.1f} s simulating); figures "
+        f"{', '.join(f + '.png/.pdf' for f in files)} drawn in the background",
+        flush=True,
+    )
+
+
+def _run_schemes(name: str, scenario, failures: list) -> tuple[dict, dict]:
+    """`(solutions, runs)`: every scheme of `scenario` simulated, and its record."""
+    solutions, runs = {}, {}
+    for scheme in scenario.schemes:
+        t = time.perf_counter()
+        sol = scenario.simulate(scheme)
+        runs[scheme] = _record(sol, scenario.t1)
+        solutions[scheme] = sol
+        r = runs[scheme]
+        print(
+            f"    {scheme:<17} {r['status']:<12} final NE error "
+            f"{r['final_ne_error']:.2e}  tail fluctuation "
+            f"{r['tail_fluctuation']:.2e}  ({time.perf_counter() - t:.1f} s)",
+            flush=True,
+        )
+        if r["status"] != "successful":
+            failures.append(f"{name}/{scheme}: solver status {r['status']}")
+    return solutions, runs
+
+
+def _timed_offset(scenario, solutions) -> dict[str, Any]:
+    """`_osnr_offset`, with the time it took printed."""
+    t = time.perf_counter()
+    offset = _osnr_offset(scenario, solutions)
+    print(
+        f"    gradient play with the bias P0 alone rests "
+        f"{offset['rest_point_ne_error']:.4f} mW from the NE "
+        f"({time.perf_counter() - t:.1f} s)",
+        flush=True,
+    )
+    return offset
+
+
+def _scenario_summary(scenario, runs: dict, offset: Optional[dict]) -> dict[str, Any]:
+    """A scenario's entry of `summary.json`."""
+    graph = None
+    if scenario.graph is not None:
+        graph = {
+            "adjacency": np.asarray(scenario.graph.adjacency).tolist(),
+            "lambda2": float(np.asarray(scenario.graph.lambda2)),
+        }
+    entry = {
+        "params": scenario.params,
+        "ne": np.asarray(scenario.x_star).tolist(),
+        "graph": graph,
+        "runs": runs,
+    }
+    if offset is not None:
+        entry["gradient_play_offset"] = offset
+    return entry
+
+
+def _largest_powers(scenario, solutions) -> dict[str, dict]:
+    """OSNR: each scheme's largest total power over the run, and (partial
+    information) the largest in any agent's estimate of the profile."""
+    extra = {}
+    extra["max_total_power"] = {
+        s: float(np.max(np.sum(np.asarray(sol.actions), axis=(1, 2))))
+        for s, sol in solutions.items()
+    }
+    if scenario.graph is not None:
+        extra["max_estimated_power"] = {
+            s: float(np.max(np.sum(np.asarray(sol.estimates), axis=(2, 3))))
+            for s, sol in solutions.items()
+        }
+    return extra
+
+
+def _finish_figures(drawing: "_FigureProcess", panels: list, out: pathlib.Path, failures: list) -> list[str]:
+    """Submit the NE-error figure of every scenario that ran, wait for all figures and
+    record their failures; returns the overview figures' stems."""
+    overview = []
+    if panels:
+        drawing.submit((panels, out), _error_figure, name="ne_error")
+        overview.append("ne_error")
+    t_wait = time.perf_counter()
+    for name, error in drawing.wait().items():
+        if error is not None:
+            failures.append(f"{name}: figures: {type(error).__name__}: {error}")
+            print(f"    FAILED: {name} figures: {error}", file=sys.stderr, flush=True)
+    print(f"figures done {time.perf_counter() - t_wait:.1f} s after the last scenario", flush=True)
+    return overview
 
 
 def _report_markdown(
@@ -527,21 +568,8 @@ def _report_markdown(
         "action over the last 10 % of the run. Every figure is written as PNG (200 dpi) "
         "and PDF.",
         "",
-        "## Figures",
-        "",
-        "| file | paper | caption |",
-        "|---|---|---|",
     ]
-    shown = set()
-    stems = list(overview) + [
-        stem for name in summary["scenarios"] for stem in report.get(name, {}).get("files", [])
-    ]
-    for stem in stems:
-        if stem in shown:
-            continue
-        shown.add(stem)
-        figure, caption = PAPER_FIGURES.get(stem, ("", ""))
-        lines.append(f"| [{stem}.png]({stem}.png), [pdf]({stem}.pdf) | {figure} | {caption} |")
+    lines += _figure_table(summary, report, overview)
     lines += ["", "## Deviations from the paper", ""]
     lines += [f"- {text}" for text in DEVIATIONS]
     lines.append("")
@@ -557,67 +585,100 @@ def _report_markdown(
         ]
     placed = set()
     for name, entry in summary["scenarios"].items():
-        rep = report.get(name, {})
-        lines.append(f"## {name}: {FIGURE_TITLES.get(name, name)}")
-        lines.append("")
-        for stem in rep.get("files", []):
-            if stem in placed:
-                continue
-            placed.add(stem)
-            figure, caption = PAPER_FIGURES.get(stem, ("", ""))
-            lines.append(f"![{figure}: {caption}]({stem}.png)")
-            lines.append("")
-            lines.append(f"*{stem}.png ({figure} of the paper): {caption}*")
-            lines.append("")
-        if entry["graph"] is not None:
-            lines.append(f"Graph: $\\lambda_2$ = {entry['graph']['lambda2']:.4f}.")
-            lines.append("")
-        lines.append("| scheme | t1 | final NE error | tail fluctuation | status |")
-        lines.append("|---|---|---|---|---|")
-        for scheme, r in entry["runs"].items():
-            lines.append(
-                f"| {scheme} | {r['t1']:g} | {r['final_ne_error']:.3e} | "
-                f"{r['tail_fluctuation']:.3e} | {r['status']} |"
-            )
-        lines.append("")
-        if "max_total_power" in rep:
-            powers = ", ".join(f"{s} {p:.3f}" for s, p in rep["max_total_power"].items())
-            lines.append(
-                f"Largest total power sum_i x_i(t) over the run (mW; P0 = "
-                f"{entry['params']['P0']}): {powers}."
-            )
-            if "max_estimated_power" in rep:
-                powers = ", ".join(
-                    f"{s} {p:.3f}" for s, p in rep["max_estimated_power"].items()
-                )
-                lines.append(
-                    f"Largest total power in any agent's estimate of the profile: {powers}."
-                )
-            over = [s for s, p in rep["max_total_power"].items() if p >= entry["params"]["P0"]]
-            if over:
-                est = rep.get("max_estimated_power", {})
-                inside = est and all(p < entry["params"]["P0"] for p in est.values())
-                lines.append(
-                    f"For {', '.join(over)} the real total power exceeds P0 during the "
-                    "transient, where the cost at the real powers is undefined; the agents "
-                    "evaluate their costs at their estimates only, which "
-                    + ("stay inside the domain." if inside else "do NOT all stay inside it.")
-                )
-            lines.append("")
-        if "gradient_play_offset" in entry:
-            lines.append(_offset_text(entry["gradient_play_offset"]))
-            lines.append("")
-        for text, ok in rep.get("checks", []):
-            lines.append(f"- {'PASS' if ok else 'FAIL'}: {text}")
-        if "seconds" in rep:
-            lines.append(
-                f"- Time: {rep['seconds']:.1f} s in all, of which "
-                f"{rep.get('compile_seconds', float('nan')):.1f} s compiling."
-            )
-        lines.append("")
+        lines += _scenario_section(name, entry, report.get(name, {}), placed)
     if failures:
         lines.append("## Failures")
         lines.append("")
         lines += [f"- {f}" for f in failures]
         lines.append("")
     return "\n".join(lines)
+
+
+def _figure_table(summary: dict, report: dict, overview: Sequence[str]) -> list[str]:
+    """REPORT.md's table of figures, each once: the overview ones first."""
+    lines = [
+        "## Figures",
+        "",
+        "| file | paper | caption |",
+        "|---|---|---|",
+    ]
+    shown = set()
+    stems = list(overview) + [
+        stem for name in summary["scenarios"] for stem in report.get(name, {}).get("files", [])
+    ]
+    for stem in stems:
+        if stem in shown:
+            continue
+        shown.add(stem)
+        figure, caption = PAPER_FIGURES.get(stem, ("", ""))
+        lines.append(f"| [{stem}.png]({stem}.png), [pdf]({stem}.pdf) | {figure} | {caption} |")
+    return lines
+
+
+def _scenario_section(name: str, entry: dict, rep: dict, placed: set) -> list[str]:
+    """REPORT.md's section of one scenario: its figures not `placed` yet (added to
+    `placed`), its runs, powers (OSNR), gradient-play offset, checks and time."""
+    lines = [f"## {name}: {FIGURE_TITLES.get(name, name)}", ""]
+    for stem in rep.get("files", []):
+        if stem in placed:
+            continue
+        placed.add(stem)
+        figure, caption = PAPER_FIGURES.get(stem, ("", ""))
+        lines.append(f"![{figure}: {caption}]({stem}.png)")
+        lines.append("")
+        lines.append(f"*{stem}.png ({figure} of the paper): {caption}*")
+        lines.append("")
+    if entry["graph"] is not None:
+        lines.append(f"Graph: $\\lambda_2$ = {entry['graph']['lambda2']:.4f}.")
+        lines.append("")
+    lines.append("| scheme | t1 | final NE error | tail fluctuation | status |")
+    lines.append("|---|---|---|---|---|")
+    for scheme, r in entry["runs"].items():
+        lines.append(
+            f"| {scheme} | {r['t1']:g} | {r['final_ne_error']:.3e} | "
+            f"{r['tail_fluctuation']:.3e} | {r['status']} |"
+        )
+    lines.append("")
+    if "max_total_power" in rep:
+        lines += _power_lines(entry, rep)
+    if "gradient_play_offset" in entry:
+        lines.append(_offset_text(entry["gradient_play_offset"]))
+        lines.append("")
+    for text, ok in rep.get("checks", []):
+        lines.append(f"- {'PASS' if ok else 'FAIL'}: {text}")
+    if "seconds" in rep:
+        lines.append(
+            f"- Time: {rep['seconds']:.1f} s in all, of which "
+            f"{rep.get('compile_seconds', float('nan')):.1f} s compiling."
+        )
+    lines.append("")
+    return lines
+
+
+def _power_lines(entry: dict, rep: dict) -> list[str]:
+    """OSNR: the largest total powers, real and estimated, against the budget P0."""
+    lines = []
+    powers = ", ".join(f"{s} {p:.3f}" for s, p in rep["max_total_power"].items())
+    lines.append(
+        f"Largest total power sum_i x_i(t) over the run (mW; P0 = "
+        f"{entry['params']['P0']}): {powers}."
+    )
+    if "max_estimated_power" in rep:
+        powers = ", ".join(
+            f"{s} {p:.3f}" for s, p in rep["max_estimated_power"].items()
+        )
+        lines.append(
+            f"Largest total power in any agent's estimate of the profile: {powers}."
+        )
+    over = [s for s, p in rep["max_total_power"].items() if p >= entry["params"]["P0"]]
+    if over:
+        est = rep.get("max_estimated_power", {})
+        inside = est and all(p < entry["params"]["P0"] for p in est.values())
+        lines.append(
+            f"For {', '.join(over)} the real total power exceeds P0 during the "
+            "transient, where the cost at the real powers is undefined; the agents "
+            "evaluate their costs at their estimates only, which "
+            + ("stay inside the domain." if inside else "do NOT all stay inside it.")
+        )
+    lines.append("")
+    return lines
