@@ -169,9 +169,21 @@ def build_parser() -> argparse.ArgumentParser:
         parser.commands[name] = p
         return p
 
-    scenarios = ", ".join(NAMES)
+    _reproduce_arguments(command("reproduce", "reproduce the experiments of the paper's Section VI"))
+    _montecarlo_arguments(
+        command("montecarlo", "run a Monte-Carlo batch over disturbances w(0) (and graphs)")
+    )
+    _tune_arguments(command("tune", "tune observer and prediction gains by gradient descent"))
+    p = command("quickstart", "run README's quickstart and print the final NE error")
+    p.add_argument("--t1", type=positive_float, default=150.0, help="horizon")
 
-    p = command("reproduce", "reproduce the experiments of the paper's Section VI")
+    command("info", "print versions, devices and the compilation cache")
+    return parser
+
+
+def _reproduce_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of `nejax reproduce`."""
+    scenarios = ", ".join(NAMES)
     p.add_argument("--out", default="results", help="output folder (figures, summary.json, REPORT.md)")
     p.add_argument(
         "--only",
@@ -182,7 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"run only these scenarios (default: all of {scenarios})",
     )
 
-    p = command("montecarlo", "run a Monte-Carlo batch over disturbances w(0) (and graphs)")
+
+def _montecarlo_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of `nejax montecarlo`."""
+    scenarios = ", ".join(NAMES)
     p.add_argument("scenario", choices=NAMES, metavar="SCENARIO", help=f"one of {scenarios}")
     p.add_argument("-n", type=integer(1), default=1000, help="number of trajectories")
     p.add_argument("--out", default="results/montecarlo", help="output folder")
@@ -239,7 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="folder to save chunks in and resume from")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    p = command("tune", "tune observer and prediction gains by gradient descent")
+
+def _tune_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of `nejax tune`."""
+    scenarios = ", ".join(NAMES)
     p.add_argument("scenario", choices=NAMES, metavar="SCENARIO", help=f"one of {scenarios}")
     # No zero: a run with no step would compile and validate for nothing.
     p.add_argument("--steps", type=integer(1), default=100, help="optimiser steps")
@@ -256,12 +274,6 @@ def build_parser() -> argparse.ArgumentParser:
         "information, order 1 or 2; 20 in partial; 2 and 10 for OSNR full and partial)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-    p = command("quickstart", "run README's quickstart and print the final NE error")
-    p.add_argument("--t1", type=positive_float, default=150.0, help="horizon")
-
-    command("info", "print versions, devices and the compilation cache")
-    return parser
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
