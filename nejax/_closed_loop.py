@@ -384,17 +384,54 @@ class ClosedLoop(eqx.Module):
           `AbstractLaw.init` (`xi0` and `estimates0` are the paper's law's).
         """
         game, agents = self.game, self.agents
-        plant = self.plant
         dtype = jnp.result_type(float)
-        n_agents, m, n = game.num_agents, game.max_action_size, game.num_actions
-        r, q = plant.max_order, plant.exosystem_size
-        shape = game.profile_shape
+        n_agents, n = game.num_agents, game.num_actions
+        self._check_law_conditions(xi0, estimates0, law0)
+        zero_estimate = isinstance(xi0, str)
+        if zero_estimate:
+            if xi0 != "zero_estimate":
+                raise ValueError(
+                    f"`xi0` must be None, an array of shape (N, q) or 'zero_estimate', "
+                    f"got {xi0!r}."
+                )
+            xi0 = None
+        values, shapes = self._read_initial_conditions(x0, v0, xi0, estimates0, w0)
+        # Built in numpy when nothing is traced: each eager `jnp` op is a compile.
+        traced = _is_traced(tuple(values.values()))
+        xp = jnp if traced else np
+
+        def value(name):
+            v = values[name]
+            return xp.zeros(shapes[name], dtype) if v is None else xp.asarray(v, dtype)
+
+        actions, v = self._initial_chain(xp, value)
+        if not self.paper_law:
+            return self._initial_law_state(xp, actions, v, value, law0, traced)
+        estimates = None
+        if self.graph is not None:
+            estimates = game.to_flat(value("estimates0")).reshape(n_agents, n)
+        observer = value("xi0")
+        if zero_estimate:
+            traced = traced or _is_traced(agents.K)
+            observer = self._zero_estimate_observer(jnp if traced else np, actions, v, dtype)
+        state = LoopState(
+            actions=actions,
+            derivatives=v,
+            observer=observer,
+            estimates=estimates,
+            exosystem=value("w0"),
+        )
+        return state if traced else jax.tree_util.tree_map(to_device, state)
+
+    def _check_law_conditions(self, xi0, estimates0, law0) -> None:
+        """Raise for initial conditions of another law than this loop's, or
+        `estimates0` without a graph."""
         if not self.paper_law:
             for name, value in (("xi0", xi0), ("estimates0", estimates0)):
                 if value is not None:
                     raise ValueError(
                         f"`{name}` is an initial condition of the paper's law "
-                        f"(`nejax.Agents`); `{type(agents).__name__}` takes its own as "
+                        f"(`nejax.Agents`); `{type(self.agents).__name__}` takes its own as "
                         "`law0` (see its `init`)."
                     )
         elif law0 is not None:
@@ -406,19 +443,18 @@ class ClosedLoop(eqx.Module):
             raise ValueError(
                 "`estimates0` is for partial information; pass a `graph` or drop it."
             )
-        zero_estimate = isinstance(xi0, str)
-        if zero_estimate:
-            if xi0 != "zero_estimate":
-                raise ValueError(
-                    f"`xi0` must be None, an array of shape (N, q) or 'zero_estimate', "
-                    f"got {xi0!r}."
-                )
-            xi0 = None
+
+    def _read_initial_conditions(self, x0, v0, xi0, estimates0, w0) -> tuple[dict, dict]:
+        """`(values, shapes)`: every initial condition read and checked (`None` where
+        not given) before any array is built, and the shape each must have."""
+        game, plant = self.game, self.plant
+        n_agents = game.num_agents
+        r, q = plant.max_order, plant.exosystem_size
+        shape = game.profile_shape
         if w0 is not None and isinstance(w0, (list, tuple)):
             w0 = _per_agent_exosystem_states(w0, plant.exosystem_sizes, q)
         if x0 is not None and not _is_traced(x0):
             x0 = as_profile(game, "x0", x0)
-        # Every input is read and checked before any array is built.
         given = {
             "x0": (x0, shape),
             "v0": (v0, (r - 1,) + shape),
@@ -427,55 +463,47 @@ class ClosedLoop(eqx.Module):
             "estimates0": (estimates0, (n_agents,) + shape),
         }
         values = {name: _read(name, value, want) for name, (value, want) in given.items()}
-        # Built in numpy when nothing is traced: each eager `jnp` op is a compile.
-        traced = _is_traced(tuple(values.values()))
-        xp = jnp if traced else np
+        return values, {name: want for name, (_, want) in given.items()}
 
-        def value(name):
-            v = values[name]
-            return xp.zeros(given[name][1], dtype) if v is None else xp.asarray(v, dtype)
-
+    def _initial_chain(self, xp, value) -> tuple:
+        """`(actions (N, m), derivatives (N, r_max - 1, m))` from `value("x0")` and
+        `value("v0")`, the derivatives beyond each agent's order zeroed."""
+        game, plant = self.game, self.plant
+        n_agents, m, r = game.num_agents, game.max_action_size, plant.max_order
         actions = game.flat_to_padded(game.to_flat(value("x0")))
         v = game.flat_to_padded(game.to_flat(value("v0")))
         v = xp.moveaxis(v, 0, 1).reshape(n_agents, r - 1, m)
         orders = np.asarray(plant.orders)
         v = xp.where((np.arange(1, r)[None, :] < orders[:, None])[:, :, None], v, 0.0)
-        if not self.paper_law:
-            law = _call_law(agents, "init", agents.init, self.context, PlantState(actions, v), law0)
-            state = LoopState(
-                actions=actions,
-                derivatives=v,
-                observer=xp.zeros((n_agents, 0), dtype),
-                estimates=None,
-                exosystem=value("w0"),
-                law=law,
-            )
-            traced = traced or _is_traced(law)
-            if traced:
-                return state
-            state = jax.tree_util.tree_map(to_device, state)
-            check_law(self, state)
-            return state
-        estimates = None
-        if self.graph is not None:
-            estimates = game.to_flat(value("estimates0")).reshape(n_agents, n)
-        observer = value("xi0")
-        if zero_estimate:
-            # xi(0) = -K v^{r-1}(0): the estimate K v^{r-1} + xi starts at zero.
-            traced = traced or _is_traced(agents.K)
-            xp = jnp if traced else np
-            _, _, top_sel, _ = self._order_structure()
-            chain = xp.concatenate([actions[:, None, :], v], axis=1)
-            top = xp.einsum("nk,nkm->nm", top_sel, chain)
-            observer = -xp.einsum("nqm,nm->nq", xp.asarray(agents.K), top).astype(dtype)
+        return actions, v
+
+    def _initial_law_state(self, xp, actions, v, value, law0, traced: bool) -> LoopState:
+        """The initial state of a law other than the paper's: its `init` from `law0`,
+        checked when concrete."""
+        agents = self.agents
+        dtype = jnp.result_type(float)
+        law = _call_law(agents, "init", agents.init, self.context, PlantState(actions, v), law0)
         state = LoopState(
             actions=actions,
             derivatives=v,
-            observer=observer,
-            estimates=estimates,
+            observer=xp.zeros((self.game.num_agents, 0), dtype),
+            estimates=None,
             exosystem=value("w0"),
+            law=law,
         )
-        return state if traced else jax.tree_util.tree_map(to_device, state)
+        traced = traced or _is_traced(law)
+        if traced:
+            return state
+        state = jax.tree_util.tree_map(to_device, state)
+        check_law(self, state)
+        return state
+
+    def _zero_estimate_observer(self, xp, actions, v, dtype):
+        """$\\xi(0) = -K v^{r-1}(0)$: the estimate $K v^{r-1} + \\xi$ starts at zero."""
+        _, _, top_sel, _ = self._order_structure()
+        chain = xp.concatenate([actions[:, None, :], v], axis=1)
+        top = xp.einsum("nk,nkm->nm", top_sel, chain)
+        return -xp.einsum("nqm,nm->nq", xp.asarray(self.agents.K), top).astype(dtype)
 
     def equilibrium(self, x_star: ArrayLike) -> LoopState:
         """The equilibrium with $w = 0$: $x = x^*$, derivatives 0, estimates
