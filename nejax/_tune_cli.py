@@ -59,31 +59,52 @@ def tuning_problem(name: str, *, t1=None, spread: float = 0.2) -> dict:
 
 def run_tune(args: argparse.Namespace) -> int:
     """Tune, print the validation losses, and write `tune.json` and `tune.png`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import matplotlib.ticker
+    plt = _agg_pyplot()
     import optax
 
     import nejax as nx
 
     problem = tuning_problem(args.scenario, t1=args.t1)
     sc = problem.pop("scenario")
-    lr, batch = args.lr, args.batch_size
     result = nx.tune(
         steps=args.steps,
         key=jax.random.PRNGKey(args.seed),
-        optimizer=optax.adam(lr),
-        batch_size=batch,
+        optimizer=optax.adam(args.lr),
+        batch_size=args.batch_size,
         validation_size=args.validation_size,
         progress=not args.quiet,
         **problem,
     )
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    ts, before, after = _held_out_errors(args, problem, sc, result)
+    _plot_tune(plt, args, result, ts, before, after, out / "tune.png")
+    report = _tune_report(args, problem, result)
+    (out / "tune.json").write_text(json.dumps(report, indent=2))
+    print(
+        f"{args.scenario} ({result.loss_kind} loss): validation ISE "
+        f"{report['validation_before']:.5g} -> "
+        f"{report['validation_after']:.5g} ({100 * report['improvement']:.1f} % lower) "
+        f"after {args.steps} steps; wrote {out / 'tune.json'} and {out / 'tune.png'}"
+    )
+    return 0 if report["skipped_steps"] < int(args.steps) else 1
 
-    # Held-out trajectories (fresh key) before and after, over the scenario's horizon.
+
+def _agg_pyplot():
+    """`matplotlib.pyplot` on the non-interactive Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _held_out_errors(args, problem: dict, sc, result):
+    """`(ts, before, after)`: the NE errors of held-out trajectories (fresh key) with
+    the hand-picked and the tuned agents, over the scenario's horizon."""
+    import nejax as nx
+
     from ._sets import sample_w
 
     w_test = sample_w(
@@ -116,6 +137,13 @@ def run_tune(args: argparse.Namespace) -> int:
 
     ts, before = trajectories(result.initial_agents)
     _, after = trajectories(result.agents)
+    return ts, before, after
+
+
+def _plot_tune(plt, args, result, ts, before, after, path: pathlib.Path) -> None:
+    """`tune.png`: the training loss, and the held-out NE errors before and after."""
+    import matplotlib.ticker
+
     from ._plot import time_axis
 
     # Times in the figures' unit (OSNR: ms, from the simulation's 100 µs), as in
@@ -146,14 +174,19 @@ def run_tune(args: argparse.Namespace) -> int:
     )
     ax1.legend()
     fig.tight_layout()
-    fig.savefig(out / "tune.png", dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _tune_report(args, problem: dict, result) -> dict:
+    """What `tune.json` holds: the run's settings, losses and tuned parameters."""
+    import nejax as nx
 
     report = {
         "scenario": args.scenario,
         "steps": int(args.steps),
-        "learning_rate": lr,
-        "batch_size": batch,
+        "learning_rate": args.lr,
+        "batch_size": args.batch_size,
         "t1": problem["t1"],
         "loss": "ise",
         "loss_kind": result.loss_kind,
@@ -178,11 +211,4 @@ def run_tune(args: argparse.Namespace) -> int:
             result.initial_agents.coefficients
         ).tolist()
         report["coefficients_after"] = np.asarray(result.agents.coefficients).tolist()
-    (out / "tune.json").write_text(json.dumps(report, indent=2))
-    print(
-        f"{args.scenario} ({result.loss_kind} loss): validation ISE "
-        f"{report['validation_before']:.5g} -> "
-        f"{report['validation_after']:.5g} ({100 * report['improvement']:.1f} % lower) "
-        f"after {args.steps} steps; wrote {out / 'tune.json'} and {out / 'tune.png'}"
-    )
-    return 0 if report["skipped_steps"] < int(args.steps) else 1
+    return report
