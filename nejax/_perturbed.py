@@ -247,17 +247,10 @@ def solve(
     final state when `save_final`). `events` is `None` or a pair of functions of the
     `LoopState` (left the domain, diverged). Returns diffrax's `Solution` and the
     step used (`nan` for an adaptive run)."""
-    game = loop.game
     state0 = eqx.tree_at(lambda s: s.exosystem, state0, jnp.zeros_like(state0.exosystem))
     y0, unravel = ravel_pytree(state0)
     plant = pert.plant
-
-    def drift(t, y, args):
-        state = unravel(y)
-        d = plant.disturbance(game, t - t0, w_plant)
-        forced = top_injection(loop, d, state)
-        return ravel_pytree(loop.vector_field(t, state))[0] + ravel_pytree(forced)[0]
-
+    drift = _drift(loop, unravel, plant, w_plant, t0)
     if pert.adaptive:
         dt = pert.dt0
         step_dt = jnp.asarray(jnp.nan, y0.dtype)
@@ -266,30 +259,9 @@ def solve(
         step_dt = dt
     jump_ts = loop.jump_ts  # a time-varying graph's switches: stepped to, not across
     if pert.noise is not None:
-        G = diffusion_matrix(loop, pert.noise, state0)
-        if loop.network is not None:  # the communication noise's G follows the graph
-
-            def diffusion(t, y, args):
-                return diffusion_matrix(loop, pert.noise, state0, t)
-        else:
-
-            def diffusion(t, y, args):
-                return G
-
+        diffusion = _diffusion(loop, pert.noise, state0)
         k = noise_size(pert.noise, loop)
-        if pert.adaptive:
-            # The tree resolves 1/64 of the first step, and no step may be smaller.
-            first = (t1 - t0) / 1000.0 if dt is None else jnp.minimum(dt, t1 - t0)
-            tol = first / 64.0
-            controller = diffrax.ClipStepSizeController(
-                diffrax.PIDController(rtol=rtol, atol=atol, dtmin=tol),
-                step_ts=ts,
-                jump_ts=jump_ts,
-            )
-            dt = first
-        else:
-            tol = dt / 2.0  # diffrax's advice for a fixed step
-            controller = diffrax.ConstantStepSize()  # `perturbation` refuses it with switches
+        controller, dt, tol = _sde_controller(pert, dt, t0, t1, ts, rtol, atol, jump_ts)
         brownian = diffrax.VirtualBrownianTree(
             t0, t1, tol=tol, shape=(k,), key=key, levy_area=levy_area(solver)
         )
@@ -298,23 +270,8 @@ def solve(
         )
     else:
         terms = diffrax.ODETerm(drift)
-        controller = (
-            diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=jump_ts)
-            if pert.adaptive
-            else diffrax.ConstantStepSize()
-        )
-    subs = [diffrax.SubSaveAt(ts=ts, fn=lambda t, y, a: saveat_fn(t, unravel(y)))]
-    if save_final:
-        subs.append(diffrax.SubSaveAt(t1=True))
-    event = None
-    if events is not None:
-        left_domain, diverged = events
-        event = diffrax.Event(
-            (
-                lambda t, y, a, **kw: left_domain(unravel(y)),
-                lambda t, y, a, **kw: diverged(unravel(y)),
-            )
-        )
+        controller = _ode_controller(pert.adaptive, rtol, atol, jump_ts)
+    saveat = _save_at(ts, saveat_fn, unravel, save_final)
     sol = diffrax.diffeqsolve(
         terms,
         solver,
@@ -322,17 +279,91 @@ def solve(
         t1,
         dt,
         y0,
-        saveat=diffrax.SaveAt(subs=subs),
+        saveat=saveat,
         stepsize_controller=controller,
         max_steps=max_steps,
         adjoint=adjoint,
         throw=throw,
-        event=event,
+        event=_stop_event(events, unravel),
     )
-    final = None
-    if save_final:
-        final = unravel(sol.ys[1][-1])
+    final = unravel(sol.ys[1][-1]) if save_final else None
     return sol, sol.ys[0], final, step_dt
+
+
+def _drift(loop: ClosedLoop, unravel, plant: PlantDisturbance, w_plant, t0):
+    """The drift on the flat state: the loop's vector field, with the plant's
+    disturbance (its own model, started at `w_plant` at `t0`) at the chains' tops."""
+    game = loop.game
+
+    def drift(t, y, args):
+        state = unravel(y)
+        d = plant.disturbance(game, t - t0, w_plant)
+        forced = top_injection(loop, d, state)
+        return ravel_pytree(loop.vector_field(t, state))[0] + ravel_pytree(forced)[0]
+
+    return drift
+
+
+def _diffusion(loop: ClosedLoop, noise, state0: LoopState):
+    """The diffusion $G$ as diffrax's `ControlTerm` reads it: constant, or following
+    a time-varying graph (the communication noise's $G$)."""
+    G = diffusion_matrix(loop, noise, state0)
+    if loop.network is not None:
+
+        def diffusion(t, y, args):
+            return diffusion_matrix(loop, noise, state0, t)
+    else:
+
+        def diffusion(t, y, args):
+            return G
+
+    return diffusion
+
+
+def _sde_controller(pert: Perturbation, dt, t0, t1, ts, rtol, atol, jump_ts):
+    """`(controller, dt0, tol)` of a noisy solve: its step-size controller, first step
+    and the Brownian tree's resolution."""
+    if pert.adaptive:
+        # The tree resolves 1/64 of the first step, and no step may be smaller.
+        first = (t1 - t0) / 1000.0 if dt is None else jnp.minimum(dt, t1 - t0)
+        tol = first / 64.0
+        controller = diffrax.ClipStepSizeController(
+            diffrax.PIDController(rtol=rtol, atol=atol, dtmin=tol),
+            step_ts=ts,
+            jump_ts=jump_ts,
+        )
+        return controller, first, tol
+    tol = dt / 2.0  # diffrax's advice for a fixed step
+    return diffrax.ConstantStepSize(), dt, tol  # `perturbation` refuses it with switches
+
+
+def _ode_controller(adaptive: bool, rtol, atol, jump_ts):
+    """A noise-free solve's step-size controller: error control, or the fixed step."""
+    if adaptive:
+        return diffrax.PIDController(rtol=rtol, atol=atol, jump_ts=jump_ts)
+    return diffrax.ConstantStepSize()
+
+
+def _save_at(ts, saveat_fn, unravel, save_final: bool) -> diffrax.SaveAt:
+    """`saveat_fn(t, state)` at `ts`, and the final flat state when `save_final`."""
+    subs = [diffrax.SubSaveAt(ts=ts, fn=lambda t, y, a: saveat_fn(t, unravel(y)))]
+    if save_final:
+        subs.append(diffrax.SubSaveAt(t1=True))
+    return diffrax.SaveAt(subs=subs)
+
+
+def _stop_event(events, unravel) -> Optional[diffrax.Event]:
+    """`events` (left the domain, diverged; functions of the `LoopState`) as a
+    `diffrax.Event` on the flat state, or `None`."""
+    if events is None:
+        return None
+    left_domain, diverged = events
+    return diffrax.Event(
+        (
+            lambda t, y, a, **kw: left_domain(unravel(y)),
+            lambda t, y, a, **kw: diverged(unravel(y)),
+        )
+    )
 
 
 @program("nejax.simulate.perturbed")
