@@ -145,6 +145,33 @@ def observer_gain(exosystem: Exosystem, poles: ArrayLike) -> Float[Array, "q dim
     """
     S, D = exosystem.S, exosystem.D
     q, dim = S.shape[0], D.shape[0]
+    poles = _read_poles(poles, q)
+    if q == 0:
+        return to_device(np.zeros((0, dim)), S.dtype)
+    concrete = not isinstance(poles, jax.core.Tracer)
+    _check_poles(poles, dim, concrete)
+    # Concrete inputs (the common case: building `Agents`) are solved in numpy, which
+    # saves compiling a dozen small XLA ops per exosystem size; traced ones in jnp.
+    numeric = concrete and not any(isinstance(a, jax.core.Tracer) for a in (S, D))
+    xp = np if numeric else jnp
+    dtype = S.dtype
+    # In numpy the placement runs in float64 even without x64: fast exosystems (the
+    # OSNR pilot tones, poles near -30) are too ill-conditioned for float32.
+    work = np.float64 if numeric else dtype
+    P, Sx, Dx = (
+        (np.asarray(poles), np.asarray(S, work), np.asarray(D, work))
+        if numeric
+        else (poles, S, D)
+    )
+    K_work = _sylvester_gain(P, Sx, Dx, dim, work, xp)
+    K = to_device(K_work, dtype)
+    if numeric:
+        _check_placement(poles, Sx, Dx, K_work, K)
+    return K
+
+
+def _read_poles(poles, q: int):
+    """`poles` as an array of `q` numbers (numpy when concrete, jnp when traced)."""
     if isinstance(poles, jax.core.Tracer):
         poles = jnp.asarray(poles)
     else:
@@ -159,9 +186,12 @@ def observer_gain(exosystem: Exosystem, poles: ArrayLike) -> Float[Array, "q dim
             f"`poles` must hold q = {q} values (the exosystem's state size), got shape "
             f"{poles.shape}."
         )
-    if q == 0:
-        return to_device(np.zeros((0, dim)), S.dtype)
-    concrete = not isinstance(poles, jax.core.Tracer)
+    return poles
+
+
+def _check_poles(poles, dim: int, concrete: bool) -> None:
+    """Raise unless concrete `poles` are finite, stable and closed under conjugation;
+    traced complex ones only for one output (their pairing is needed at trace time)."""
     if concrete:
         p = np.asarray(poles)
         if not np.all(np.isfinite(p)):
@@ -181,19 +211,12 @@ def observer_gain(exosystem: Exosystem, poles: ArrayLike) -> Float[Array, "q dim
             f"(dim = {dim}): their conjugate pairing must be known at trace time. "
             "Pass concrete poles, real poles, or the gain `K` directly."
         )
-    # Concrete inputs (the common case: building `Agents`) are solved in numpy, which
-    # saves compiling a dozen small XLA ops per exosystem size; traced ones in jnp.
-    numeric = concrete and not any(isinstance(a, jax.core.Tracer) for a in (S, D))
-    xp = np if numeric else jnp
-    dtype = S.dtype
-    # In numpy the placement runs in float64 even without x64: fast exosystems (the
-    # OSNR pilot tones, poles near -30) are too ill-conditioned for float32.
-    work = np.float64 if numeric else dtype
-    P, Sx, Dx = (
-        (np.asarray(poles), np.asarray(S, work), np.asarray(D, work))
-        if numeric
-        else (poles, S, D)
-    )
+
+
+def _sylvester_gain(P, Sx, Dx, dim: int, work, xp):
+    """$K = T^{-1} G$ with $T S - \\Lambda T = G D$ (in `work` precision; NaNs when
+    numpy finds $T$ singular)."""
+    q = Sx.shape[0]
     if dim == 1:
         lam, G = _companion(P, work, xp)
     else:
@@ -203,29 +226,31 @@ def observer_gain(exosystem: Exosystem, poles: ArrayLike) -> Float[Array, "q dim
     op = xp.kron(Sx.T, eye) - xp.kron(eye, lam)
     try:
         T = xp.linalg.solve(op, (G @ Dx).T.reshape(-1)).reshape(q, q).T
-        K_work = xp.linalg.solve(T, G)
+        return xp.linalg.solve(T, G)
     except np.linalg.LinAlgError:  # numpy only; jnp returns non-finite values
-        K_work = np.full((q, dim), np.nan)
-    K = to_device(K_work, dtype)
-    if numeric:
-        closed = Sx - np.asarray(K_work) @ Dx
-        want = np.sort_complex(np.asarray(poles, complex))
-        if np.all(np.isfinite(closed)):
-            got = np.sort_complex(np.linalg.eigvals(closed))
-            # Compare characteristic polynomials: repeated poles make S - K D
-            # defective, and its eigenvalues are then accurate to eps^(1/multiplicity).
-            want_poly = np.real(np.poly(want))
-            err = np.max(np.abs(np.poly(closed) - want_poly)) / np.abs(want_poly).max()
-        else:
-            got, err = "non-finite values: T is singular", np.inf
-        if not err <= 1e-8 or not np.all(np.isfinite(K)):
-            raise ValueError(
-                f"Pole placement for `poles`={np.asarray(poles)} failed (eigenvalues "
-                f"reached {got}). With several outputs the poles are spread over the "
-                "outputs, about q / dim each, which not every (S, D) can host: try "
-                "other poles, or pass the gain `K` directly."
-            )
-    return K
+        return np.full((q, dim), np.nan)
+
+
+def _check_placement(poles, Sx, Dx, K_work, K) -> None:
+    """Raise unless $\\sigma(S - K D)$ matches `poles` (characteristic polynomials
+    within 1e-8) and `K` is finite."""
+    closed = Sx - np.asarray(K_work) @ Dx
+    want = np.sort_complex(np.asarray(poles, complex))
+    if np.all(np.isfinite(closed)):
+        got = np.sort_complex(np.linalg.eigvals(closed))
+        # Compare characteristic polynomials: repeated poles make S - K D
+        # defective, and its eigenvalues are then accurate to eps^(1/multiplicity).
+        want_poly = np.real(np.poly(want))
+        err = np.max(np.abs(np.poly(closed) - want_poly)) / np.abs(want_poly).max()
+    else:
+        got, err = "non-finite values: T is singular", np.inf
+    if not err <= 1e-8 or not np.all(np.isfinite(K)):
+        raise ValueError(
+            f"Pole placement for `poles`={np.asarray(poles)} failed (eigenvalues "
+            f"reached {got}). With several outputs the poles are spread over the "
+            "outputs, about q / dim each, which not every (S, D) can host: try "
+            "other poles, or pass the gain `K` directly."
+        )
 
 
 def _companion(poles: Array, dtype, xp=jnp) -> tuple[Array, Array]:
