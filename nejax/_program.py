@@ -137,23 +137,13 @@ def describe(tree: Any) -> str:
 
 
 def _describe(obj, out: list, *, static: bool, seen: set) -> None:
+    """Append `obj`'s description to `out` (see `describe`); `static`: arrays are
+    described by their values too, `seen`: the objects above it (for cycles)."""
     if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
         out.append(f"{type(obj).__name__}:{obj!r}")
         return
     if isinstance(obj, (jax.Array, np.ndarray, np.generic)):
-        if isinstance(obj, jax.core.Tracer):
-            raise Unfingerprintable("a traced value")
-        if jax.dtypes.issubdtype(obj.dtype, jax.dtypes.prng_key):
-            out.append(f"key{tuple(np.shape(obj))}{obj.dtype}")
-            if static:
-                _describe(jax.random.key_data(obj), out, static=True, seen=seen)
-            return
-        a = np.asarray(obj) if static else obj
-        out.append(f"array{tuple(np.shape(a))}{np.dtype(a.dtype).str}")
-        if static or isinstance(obj, np.generic):
-            out.append(hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest())
-        else:
-            out.append(f"weak={bool(getattr(obj, 'weak_type', False))}")
+        _describe_array(obj, out, static=static, seen=seen)
         return
     key = id(obj)
     if key in seen:
@@ -177,6 +167,33 @@ def _describe(obj, out: list, *, static: bool, seen: set) -> None:
                 seen=seen,
             )
         return
+    if isinstance(obj, (tuple, list, dict)):
+        _describe_collection(obj, out, static=static, seen=seen)
+        return
+    _describe_other(obj, out, static=static, seen=seen)
+
+
+def _describe_array(obj, out: list, *, static: bool, seen: set) -> None:
+    """An array's shape and dtype, and its values' hash where they are structure
+    (`static`, or a numpy scalar); a traced one cannot be described."""
+    if isinstance(obj, jax.core.Tracer):
+        raise Unfingerprintable("a traced value")
+    if jax.dtypes.issubdtype(obj.dtype, jax.dtypes.prng_key):
+        out.append(f"key{tuple(np.shape(obj))}{obj.dtype}")
+        if static:
+            _describe(jax.random.key_data(obj), out, static=True, seen=seen)
+        return
+    a = np.asarray(obj) if static else obj
+    out.append(f"array{tuple(np.shape(a))}{np.dtype(a.dtype).str}")
+    if static or isinstance(obj, np.generic):
+        out.append(hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest())
+    else:
+        out.append(f"weak={bool(getattr(obj, 'weak_type', False))}")
+
+
+def _describe_collection(obj, out: list, *, static: bool, seen: set) -> None:
+    """A tuple or list (with its class when a subclass: a named tuple) item by item,
+    or a dict by its keys in a fixed order."""
     if isinstance(obj, (tuple, list)):
         out.append(f"{type(obj).__qualname__}[{len(obj)}]")
         if type(obj) not in (tuple, list):
@@ -184,12 +201,15 @@ def _describe(obj, out: list, *, static: bool, seen: set) -> None:
         for item in obj:
             _describe(item, out, static=static, seen=seen)
         return
-    if isinstance(obj, dict):
-        out.append(f"dict[{len(obj)}]")
-        for k in sorted(obj, key=repr):
-            out.append(repr(k))
-            _describe(obj[k], out, static=static, seen=seen)
-        return
+    out.append(f"dict[{len(obj)}]")
+    for k in sorted(obj, key=repr):
+        out.append(repr(k))
+        _describe(obj[k], out, static=static, seen=seen)
+
+
+def _describe_other(obj, out: list, *, static: bool, seen: set) -> None:
+    """Functions (nejax's and its dependencies', with their closures), partials,
+    methods, classes, other callables and plain objects of trusted modules."""
     if isinstance(obj, functools.partial):
         out.append("partial")
         _describe((obj.func, obj.args, obj.keywords), out, static=True, seen=seen)
