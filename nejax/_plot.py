@@ -185,55 +185,19 @@ def plot_sensor(
             gridspec_kw=dict(width_ratios=[1.3, 1.0] if split else [1.0]),
         )[0]
         note = _coordinate_note(solutions, k, disturbance_unit)
-        drawn = dict(data)
-        gap = _largest_difference(data, k)
-        if gap is not None:
-            values = np.concatenate([x[..., k].ravel() for _, x in data.values()])
-            if gap <= COINCIDE * max(float(np.ptp(values)), np.finfo(float).tiny):
-                note += (
-                    f"; the schemes coincide (largest difference {gap:.1e} m): "
-                    "drawn once, solid"
-                )
-                drawn = {"coincide": next(iter(data.values()))}
-                coincided = True
+        drawn, once = _drawn_once_where_coinciding(data, k)
+        if once is not None:
+            note += once
+            coincided = True
         for c, (lo, hi) in enumerate(spans):
             ax = axes[c]
-            for scheme, (ts, x) in drawn.items():
-                keep = (ts >= lo) & (ts <= hi)
-                style = COINCIDE_STYLE if scheme == "coincide" else SCHEME_STYLES.get(scheme, {})
-                for i in range(n_agents):
-                    ax.plot(
-                        ts[keep],
-                        x[keep, i, k],
-                        color=colors[i],
-                        marker=MARKERS[i % len(MARKERS)],
-                        markersize=4,
-                        # Staggered along the curve, in display distance, so that
-                        # coinciding curves show every robot's markers.
-                        markevery=(0.12 * (i + 0.5) / n_agents, 0.12),
-                        markerfacecolor="none" if scheme == "gradient_play" else colors[i],
-                        **style,
-                    )
+            _draw_robots(ax, drawn, k, lo, hi, colors)
             if c == columns - 1:
-                ax.scatter(
-                    np.full(n_agents, hi),
-                    x_star[:, k],
-                    marker="*",
-                    s=110,
-                    c=colors,
-                    edgecolors="k",
-                    zorder=5,
-                    clip_on=False,
-                )
+                _mark_equilibrium(ax, hi, x_star[:, k], colors)
             ax.set_xlim(lo, hi)
             ax.grid(alpha=0.3)
             if split:
-                span = (
-                    rf"transient, $0 \leq t \leq {split:g}$ s"
-                    if c == 0
-                    else rf"${split:g} \leq t \leq {t_end:g}$ s"
-                )
-                ax.set_title(span, fontsize=9, loc="right")
+                ax.set_title(_span_title(c, split, t_end), fontsize=9, loc="right")
             if k == 1:
                 ax.set_xlabel(r"time $t$ (s)")
         axes[0].set_ylabel(rf"position $x_{{i,{k + 1}}}$ (m)")
@@ -244,6 +208,64 @@ def plot_sensor(
     if title:
         plots.suptitle(title)
     return fig
+
+
+def _drawn_once_where_coinciding(data: Mapping[str, tuple], k: int) -> tuple[dict, Optional[str]]:
+    """`(drawn, note)`: the schemes' `(ts, actions)` to draw in coordinate `k`, one
+    entry `"coincide"` with what to add to the row's note where every scheme agrees
+    to `COINCIDE` of the panel's height, else all of them and `None`."""
+    gap = _largest_difference(data, k)
+    if gap is not None:
+        values = np.concatenate([x[..., k].ravel() for _, x in data.values()])
+        if gap <= COINCIDE * max(float(np.ptp(values)), np.finfo(float).tiny):
+            note = (
+                f"; the schemes coincide (largest difference {gap:.1e} m): "
+                "drawn once, solid"
+            )
+            return {"coincide": next(iter(data.values()))}, note
+    return dict(data), None
+
+
+def _draw_robots(ax, drawn: Mapping[str, tuple], k: int, lo: float, hi: float, colors) -> None:
+    """Every robot's coordinate `k` over `[lo, hi]`, for each drawn scheme."""
+    n_agents = len(colors)
+    for scheme, (ts, x) in drawn.items():
+        keep = (ts >= lo) & (ts <= hi)
+        style = COINCIDE_STYLE if scheme == "coincide" else SCHEME_STYLES.get(scheme, {})
+        for i in range(n_agents):
+            ax.plot(
+                ts[keep],
+                x[keep, i, k],
+                color=colors[i],
+                marker=MARKERS[i % len(MARKERS)],
+                markersize=4,
+                # Staggered along the curve, in display distance, so that
+                # coinciding curves show every robot's markers.
+                markevery=(0.12 * (i + 0.5) / n_agents, 0.12),
+                markerfacecolor="none" if scheme == "gradient_play" else colors[i],
+                **style,
+            )
+
+
+def _mark_equilibrium(ax, t: float, x_star_k, colors) -> None:
+    """Stars at time `t` (the panel's right edge) on each robot's NE coordinate."""
+    ax.scatter(
+        np.full(len(colors), t),
+        x_star_k,
+        marker="*",
+        s=110,
+        c=colors,
+        edgecolors="k",
+        zorder=5,
+        clip_on=False,
+    )
+
+
+def _span_title(c: int, split: float, t_end: float) -> str:
+    """The title of panel `c` of a split time axis."""
+    if c == 0:
+        return rf"transient, $0 \leq t \leq {split:g}$ s"
+    return rf"${split:g} \leq t \leq {t_end:g}$ s"
 
 
 def _scheme_and_agent_legends(
@@ -345,9 +367,6 @@ def plot_osnr(
 
     **Returns:** a `matplotlib.figure.Figure`.
     """
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-
     from ._scenarios import osnr_ratio
 
     def decibel(x):
@@ -362,15 +381,7 @@ def plot_osnr(
         )
     ne_db = decibel(np.asarray(first.x_star)[:, 0])
     rest_db = None if rest_point is None else decibel(np.asarray(rest_point).reshape(-1))
-    curves = {}
-    for scheme, sol in solutions.items():
-        ts = np.asarray(sol.ts)
-        step = float(ts[1] - ts[0]) if ts.shape[0] > 1 else 1.0
-        samples = max(1, int(round(window / step)))
-        db = decibel(np.asarray(sol.actions)[..., 0])
-        swing = float(np.max(np.ptp(db[-samples:], axis=0)))
-        band = rolling_envelope(db, samples) if swing > FLUCTUATING_DB else None
-        curves[scheme] = (ts * time_unit_ms, db, band)
+    curves = _osnr_curves(solutions, decibel, time_unit_ms, window)
     rows = 2 if n_agents > 4 else 1
     cols = -(-n_agents // rows)
     fig = _figure(2.3 * cols + 2.6, 2.2 * rows + 0.8)
@@ -380,27 +391,59 @@ def plot_osnr(
         if i >= n_agents:
             ax.set_visible(False)
             continue
-        for scheme, (t_ms, db, band) in curves.items():
-            color = SCHEME_COLORS.get(scheme, "0.4")
-            style = SCHEME_STYLES.get(scheme, {})
-            if band is None:
-                ax.plot(t_ms, db[:, i], color=color, **style)
-            else:
-                low, mean, high = band
-                ax.fill_between(t_ms, low[:, i], high[:, i], color=color, alpha=0.25,
-                                linewidth=0, zorder=0)
-                ax.plot(t_ms, mean[:, i], color=color, **style)
-        ax.axhline(ne_db[i], color="k", linewidth=0.9, zorder=4)
-        if rest_db is not None:
-            ax.axhline(rest_db[i], color="0.45", linewidth=0.9, linestyle="-.", zorder=4)
-        ax.set_title(f"channel {i + 1}", fontsize=9)
+        _draw_channel(ax, i, curves, ne_db[i], None if rest_db is None else rest_db[i])
         ax.grid(alpha=0.3)
         if i % cols == 0:
             ax.set_ylabel(r"$\mathrm{OSNR}_i$ (dB)")
         if i // cols == rows - 1 or i + cols >= n_agents:
             ax.set_xlabel(r"time $t$ (ms)")
+    handles = _osnr_handles(curves, f"{window * time_unit_ms:g} ms", rest_db is not None, rest_label)
+    fig.legend(handles=handles, fontsize=8, loc="outside right upper")
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def _osnr_curves(solutions: Mapping[str, Solution], decibel, time_unit_ms: float, window: float) -> dict:
+    """`{scheme: (times in ms, OSNR in dB, band)}`: `band` is the rolling
+    `(low, mean, high)` over `window` of a scheme that keeps fluctuating, else `None`."""
+    curves = {}
+    for scheme, sol in solutions.items():
+        ts = np.asarray(sol.ts)
+        step = float(ts[1] - ts[0]) if ts.shape[0] > 1 else 1.0
+        samples = max(1, int(round(window / step)))
+        db = decibel(np.asarray(sol.actions)[..., 0])
+        swing = float(np.max(np.ptp(db[-samples:], axis=0)))
+        band = rolling_envelope(db, samples) if swing > FLUCTUATING_DB else None
+        curves[scheme] = (ts * time_unit_ms, db, band)
+    return curves
+
+
+def _draw_channel(ax, i: int, curves: dict, ne_db: float, rest_db: Optional[float]) -> None:
+    """Channel `i`'s panel: every scheme's curve (or band and mean), the NE's OSNR and
+    the rest point's (when given)."""
+    for scheme, (t_ms, db, band) in curves.items():
+        color = SCHEME_COLORS.get(scheme, "0.4")
+        style = SCHEME_STYLES.get(scheme, {})
+        if band is None:
+            ax.plot(t_ms, db[:, i], color=color, **style)
+        else:
+            low, mean, high = band
+            ax.fill_between(t_ms, low[:, i], high[:, i], color=color, alpha=0.25,
+                            linewidth=0, zorder=0)
+            ax.plot(t_ms, mean[:, i], color=color, **style)
+    ax.axhline(ne_db, color="k", linewidth=0.9, zorder=4)
+    if rest_db is not None:
+        ax.axhline(rest_db, color="0.45", linewidth=0.9, linestyle="-.", zorder=4)
+    ax.set_title(f"channel {i + 1}", fontsize=9)
+
+
+def _osnr_handles(curves: dict, span: str, rest: bool, rest_label: str) -> list:
+    """The OSNR figure's legend: exactly what is drawn, scheme by scheme."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
     handles = []
-    span = f"{window * time_unit_ms:g} ms"
     for scheme, (_, _, band) in curves.items():
         color = SCHEME_COLORS.get(scheme, "0.4")
         label = SCHEME_LABELS.get(scheme, scheme)
@@ -416,14 +459,11 @@ def plot_osnr(
                       label=f"{label}:\nmin-max over {span}")
             )
     handles.append(Line2D([], [], color="k", linewidth=0.9, label=r"OSNR at the NE $x^*$"))
-    if rest_db is not None:
+    if rest:
         handles.append(
             Line2D([], [], color="0.45", linewidth=0.9, linestyle="-.", label=rest_label)
         )
-    fig.legend(handles=handles, fontsize=8, loc="outside right upper")
-    if title:
-        fig.suptitle(title)
-    return fig
+    return handles
 
 
 def log_limits(*arrays, quantile: float = 1e-3) -> Optional[tuple[float, float]]:
