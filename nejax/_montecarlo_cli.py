@@ -44,7 +44,6 @@ def run_montecarlo(args: argparse.Namespace) -> int:
     """Run `nejax montecarlo` (arguments already checked by the parser); returns 0 when
     every trajectory converged, 1 otherwise (the results are written either way)."""
     from . import _scenarios
-    from ._closed_loop import ClosedLoop
     from ._montecarlo import montecarlo
 
     scenario = _scenarios.get(args.scenario)
@@ -52,16 +51,7 @@ def run_montecarlo(args: argparse.Namespace) -> int:
     num_saves = min(scenario.num_saves, 401) if args.num_saves is None else args.num_saves
     W = disturbance_box(scenario.w0, args.spread)
     agents = scenario.agents["internal_model"]
-    if args.start == "equilibrium":
-        # At rest at the NE with a zero disturbance estimate: the NE error is then the
-        # disturbance's doing alone, so every output depends on w(0).
-        loop = ClosedLoop(scenario.game, agents, scenario.graph)
-        start = loop.equilibrium(scenario.x_star)
-        x0, xi0, estimates0 = scenario.x_star, start.observer, start.estimates
-        if estimates0 is not None:
-            estimates0 = estimates0.reshape((-1,) + scenario.game.profile_shape)
-    else:
-        x0, xi0, estimates0 = scenario.x0, scenario.xi0, scenario.estimates0
+    x0, xi0, estimates0 = _initial_conditions(args.start, scenario, agents)
     print(
         f"{args.scenario}: {args.n} trajectories from the {args.start}; W = w0 +- "
         f"{args.spread:g} (|w0| + 0.1 max|w0|) around the scenario's w0 = "
@@ -110,8 +100,31 @@ def run_montecarlo(args: argparse.Namespace) -> int:
         "W": {"low": np.asarray(W.low).tolist(), "high": np.asarray(W.high).tolist()},
     }
     (out / "run.json").write_text(json.dumps(meta, indent=2))
+    _print_summary(args.scenario, result.method, summary, out, time_unit, plot_unit)
+    return 0 if summary["fraction_converged"] == 1.0 else 1
+
+
+def _initial_conditions(start: str, scenario, agents) -> tuple:
+    """`(x0, xi0, estimates0)` of `--start`: the scenario's own, or at rest at the NE
+    with a zero disturbance estimate."""
+    if start != "equilibrium":
+        return scenario.x0, scenario.xi0, scenario.estimates0
+    from ._closed_loop import ClosedLoop
+
+    # At rest at the NE with a zero disturbance estimate: the NE error is then the
+    # disturbance's doing alone, so every output depends on w(0).
+    loop = ClosedLoop(scenario.game, agents, scenario.graph)
+    state = loop.equilibrium(scenario.x_star)
+    x0, xi0, estimates0 = scenario.x_star, state.observer, state.estimates
+    if estimates0 is not None:
+        estimates0 = estimates0.reshape((-1,) + scenario.game.profile_shape)
+    return x0, xi0, estimates0
+
+
+def _print_summary(name: str, method: str, summary: dict, out: Path, time_unit, plot_unit) -> None:
+    """The batch's outcome in a line, its remarks, and the plots' time unit."""
     print(
-        f"{args.scenario}: {summary['num_trajectories']} trajectories ({result.method}), "
+        f"{name}: {summary['num_trajectories']} trajectories ({method}), "
         f"{100 * summary['fraction_converged']:.1f}% converged below {summary['tol']:g}, "
         f"{summary['num_failed']} failed; worst final NE error "
         f"{summary['worst']['final_ne_error']:.3e}; results in {out}/"
@@ -123,4 +136,3 @@ def run_montecarlo(args: argparse.Namespace) -> int:
             f"note: times (t1, settling times, the notes above) are in units of "
             f"{time_unit}; the plots show them in {plot_unit}."
         )
-    return 0 if summary["fraction_converged"] == 1.0 else 1
