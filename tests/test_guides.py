@@ -74,7 +74,7 @@ def same_output(printed: str, shown: str) -> list[str]:
 
 
 def test_every_python_block_shows_its_output():
-    assert len(BLOCKS) == 5, "a new block needs a test of its own below"
+    assert len(BLOCKS) == 6, "a new block needs a test of its own below"
     assert all(shown is not None for _, shown in BLOCKS[1:]), "show what each run prints"
 
 
@@ -89,7 +89,7 @@ def test_the_law_is_as_long_as_the_guide_says():
     assert issubclass(ns["ConsensusPI"], nx.AbstractLaw)
 
 
-@pytest.mark.parametrize("k", range(1, 5))
+@pytest.mark.parametrize("k", range(1, 6))
 def test_block_prints_what_the_guide_shows(k):
     run_through(k)
     problems = same_output(_printed[k], BLOCKS[k][1])
@@ -147,6 +147,17 @@ def test_tuning_prose():
     before, after = np.exp(np.asarray(ns["law"].log_gains)), np.exp(np.asarray(tuned.agents.log_gains))
     # "mostly by raising k_p and the consensus gain c"
     assert after[0] > 2 * before[0] and after[2] > 2 * before[2]
+
+
+def test_exact_tools_prose():
+    """The law's exact ISE is finite for every w(0) (the disturbance is rejected) and
+    agrees with the simulated one to the trapezoid rule's error."""
+    ns = run_through(5)
+    quad, sol, w0 = ns["quad"], ns["sol"], np.asarray(ns["w0"])
+    assert quad.reason.startswith("converged") and np.max(np.abs(np.asarray(quad.M))) > 0
+    nx = ns["nx"]
+    assert float(quad(w0)) == pytest.approx(float(nx.integral_squared_error(sol)), rel=1e-5)
+    assert "agrees to its quadrature error" in PROSE
 
 
 @pytest.fixture(autouse=True, scope="module")
