@@ -36,7 +36,7 @@ out = {}
 LIBRARY = {
     "import nejax": """
 t = time.perf_counter()
-import nejax._simulate, nejax._montecarlo, nejax._tune, nejax._certify
+import nejax._loop.simulate, nejax._ensembles.montecarlo, nejax._tuning.tune, nejax._analysis.certify
 out["import nejax (all modules)"] = time.perf_counter() - t + (t_jax - t_start)
 """,
     "NE solve": """

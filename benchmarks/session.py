@@ -60,7 +60,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp, numpy as np, optax
 import nejax as nx
-from nejax import _program
+from nejax._core import program as _program
 nx.enable_compilation_cache(sys.argv[1])
 t_imported = time.perf_counter()
 compiles = [0]

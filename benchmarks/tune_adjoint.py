@@ -17,8 +17,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 import nejax as nx  # noqa: E402
-import nejax._tune_compiled as _tune  # noqa: E402
-from nejax._tune_data import _draw_graphs  # noqa: E402
+import nejax._tuning.tune_compiled as _tune  # noqa: E402
+from nejax._tuning.tune_data import _draw_graphs  # noqa: E402
 
 
 def main() -> None:

@@ -23,7 +23,7 @@ the expected ISE over W (`QuadraticLoss.expectation`) of each.
 
 Problems: the four sensor-network scenarios (`nx.scenarios.get`, internal-model
 agents, W the box around the scenario's w(0) of `nejax tune`, its horizon; see
-`nejax/_tune_cli.py::tuning_problem`) and random heterogeneous quadratic games of
+`nejax/_cli/tune_cli.py::tuning_problem`) and random heterogeneous quadratic games of
 N = 10 and N = 30 scalar agents (orders 1 and 2 alternating, a constant disturbance
 each, full information, W = [0.3, 0.7]^N, t1 = 10); and, with `--problems
 two_agent`, the two-agent case `tests/test_tune.py` builds so that the mean and the
@@ -53,10 +53,10 @@ import optax  # noqa: E402
 
 import nejax as nx  # noqa: E402
 from nejax import _tune_compiled as _tune  # noqa: E402
-from nejax._exact import _horizon, initial_conditions  # noqa: E402
-from nejax._sets import sample_w  # noqa: E402
-from nejax._tune_cli import tuning_problem  # noqa: E402
-from nejax._tune_data import _draw_graphs  # noqa: E402
+from nejax._analysis.exact import _horizon, initial_conditions  # noqa: E402
+from nejax._cli.tune_cli import tuning_problem  # noqa: E402
+from nejax._ensembles.sets import sample_w  # noqa: E402
+from nejax._tuning.tune_data import _draw_graphs  # noqa: E402
 
 
 SENSORS = (

@@ -13,7 +13,7 @@ Problems (issue 14):
   built once from `RANDOM_SEED`, t1 = 20, t_acc = 1.
 
 In every problem $w(0)$ is drawn uniformly from the box that `nejax montecarlo` uses,
-`nejax._montecarlo_cli.disturbance_box(w0, 0.2)` around the nominal $w_0$.
+`nejax._cli.montecarlo_cli.disturbance_box(w0, 0.2)` around the nominal $w_0$.
 
 The baselines' state is the closed loop of `docs/paper-notes.md` without padding: per
 agent its chain $x_i, v_i^1, \\dots, v_i^{r_i-1}$ (each of size $n_i$), then per agent
@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import nejax as nx
-from nejax._montecarlo_cli import disturbance_box
+from nejax._cli.montecarlo_cli import disturbance_box
 
 
 SPREAD = 0.2  # `nejax montecarlo --spread` default

@@ -14,15 +14,15 @@ from typing import Any
 
 
 _EXPORTS = {
-    "_agent": ("Agents", "default_coefficients"),
-    "_cache": ("enable_compilation_cache",),
-    "_certify": ("AgentCheck", "Certificate", "certify", "loop_jacobian"),
-    "_checkpoint": ("CheckpointError",),
-    "_closed_loop": ("ClosedLoop", "LoopState"),
-    "_communication": ("EventTriggered", "Sampled"),
-    "_exact": ("exact_loss", "QuadraticLoss"),
-    "_gains": ("agents_from_gains", "gain_parameters", "GainParameters", "observer_poles"),
-    "_game": (
+    "_laws.agent": ("Agents", "default_coefficients"),
+    "_core.cache": ("enable_compilation_cache",),
+    "_analysis.certify": ("AgentCheck", "Certificate", "certify", "loop_jacobian"),
+    "_ensembles.checkpoint": ("CheckpointError",),
+    "_loop.closed_loop": ("ClosedLoop", "LoopState"),
+    "_loop.communication": ("EventTriggered", "Sampled"),
+    "_analysis.exact": ("exact_loss", "QuadraticLoss"),
+    "_laws.gains": ("agents_from_gains", "gain_parameters", "GainParameters", "observer_poles"),
+    "_games.game": (
         "cost_values",
         "extended_pseudo_gradient",
         "Game",
@@ -31,20 +31,20 @@ _EXPORTS = {
         "own_gradients",
         "pseudo_gradient",
     ),
-    "_graph": (
+    "_games.graph": (
         "algebraic_connectivity",
         "apply_laplacian",
         "Graph",
         "is_connected",
         "laplacian",
     ),
-    "_losses": (
+    "_loop.losses": (
         "integral_squared_error",
         "integral_time_absolute_error",
         "integral_time_squared_error",
         "terminal_error",
     ),
-    "_law": (
+    "_laws.law": (
         "AbstractLaw",
         "Context",
         "Measured",
@@ -53,26 +53,26 @@ _EXPORTS = {
         "PlantState",
         "Received",
     ),
-    "_lyapunov": ("solve_lyapunov",),
-    "_linear_response": (
+    "_analysis.lyapunov": ("solve_lyapunov",),
+    "_analysis.linear_response": (
         "frequency_response",
         "FrequencyResponse",
         "stationary_covariance",
         "StationaryCovariance",
     ),
-    "_montecarlo": ("montecarlo",),
-    "_montecarlo_result": ("MonteCarloResult", "MonteCarloSummary"),
-    "_network": ("GraphSchedule", "LinkFailures"),
-    "_noise": ("Noise",),
-    "_options": ("InitialConditions",),
-    "_noise_statistics": ("NoiseStatistics",),
-    "_plot": ("plot_graph", "plot_osnr", "plot_sensor"),
-    "_sets": ("Ball", "Box", "RandomGraphs"),
-    "_simulate": ("simulate",),
-    "_solution": ("Solution", "status_name"),
-    "_tune": ("tune", "TuneResult"),
-    "_tune_compiled": ("tuning_loss_and_grad",),
-    "_worst_case": ("worst_case", "WorstCase"),
+    "_ensembles.montecarlo": ("montecarlo",),
+    "_ensembles.montecarlo_result": ("MonteCarloResult", "MonteCarloSummary"),
+    "_games.network": ("GraphSchedule", "LinkFailures"),
+    "_loop.noise": ("Noise",),
+    "_core.options": ("InitialConditions",),
+    "_ensembles.noise_statistics": ("NoiseStatistics",),
+    "_experiments.plot": ("plot_graph", "plot_osnr", "plot_sensor"),
+    "_ensembles.sets": ("Ball", "Box", "RandomGraphs"),
+    "_loop.simulate": ("simulate",),
+    "_loop.solution": ("Solution", "status_name"),
+    "_tuning.tune": ("tune", "TuneResult"),
+    "_tuning.tune_compiled": ("tuning_loss_and_grad",),
+    "_analysis.worst_case": ("worst_case", "WorstCase"),
 }
 _SUBPACKAGES = ("disturbance", "laws", "scenarios")
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}

@@ -1,4 +1,4 @@
-"""The exact tools for any law whose closed loop is affine (`nejax._affine_loop`):
+"""The exact tools for any law whose closed loop is affine (`nejax._analysis.affine_loop`):
 `exact_loss`, `stationary_covariance` and `frequency_response` through the regulator
 equations, against the paper's law's own error coordinates, closed forms and
 simulation."""
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import nejax as nx
-from nejax import _exact, _linear_response
-from nejax._affine_loop import affine_structure
-from nejax._closed_loop import ClosedLoop
+from nejax._analysis import exact as _exact, linear_response as _linear_response
+from nejax._analysis.affine_loop import affine_structure
+from nejax._loop.closed_loop import ClosedLoop
 
 
 G = np.array([[2.0, 1.0], [1.0, 2.0]])  # a potential game, eigenvalues 1 and 3

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import nejax as nx
-from nejax._agent import observer_matrix
+from nejax._laws.agent import observer_matrix
 from nejax.disturbance import bias_and_tones, constant, observer_gain, sinusoid
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import nejax as nx
-from nejax._checkpoint import checksum, remove_stale_temporaries
+from nejax._ensembles.checkpoint import checksum, remove_stale_temporaries
 
 
 AGENTS = nx.Agents(order=1, disturbance=nx.disturbance.constant(1))

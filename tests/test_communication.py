@@ -1,4 +1,4 @@
-"""Sampled-data and event-triggered communication (`nejax._communication`)."""
+"""Sampled-data and event-triggered communication (`nejax._loop.communication`)."""
 
 import equinox as eqx
 from helpers import COMPILES, quadratic_game

@@ -19,7 +19,8 @@ import optax
 import pytest
 
 import nejax as nx
-from nejax import _cli, _plot
+from nejax._cli import cli as _cli
+from nejax._experiments import plot as _plot
 
 
 KEY = jax.random.PRNGKey(0)
@@ -516,7 +517,7 @@ def test_cli_output_folders_are_checked_before_the_run(name, tmp_path, capsys):
 
 
 def test_cli_accuracy_range_is_the_library_one():
-    from nejax import _montecarlo
+    from nejax._ensembles import montecarlo as _montecarlo
 
     low, high = _cli.ACCURACY_RANGE
     for value in (low, high):
@@ -532,7 +533,7 @@ def test_cli_accuracy_range_is_the_library_one():
 def test_cli_checks_arguments_before_importing_jax():
     script = (
         "import sys\n"
-        "from nejax._cli import main\n"
+        "from nejax._cli.cli import main\n"
         "try:\n"
         "    main(['montecarlo', 'osnr_full', '-n', '-5'])\n"
         "except SystemExit as e:\n"

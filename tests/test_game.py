@@ -150,7 +150,7 @@ def test_nash_equilibrium_is_robust_on_strongly_monotone_games():
 
 
 def test_newton_alone_fails_where_the_fallback_succeeds():
-    from nejax import _game
+    from nejax._games import game as _game
 
     game, x_star = _monotone_game(6)
     x0 = jnp.zeros((6, 1))
@@ -161,7 +161,7 @@ def test_newton_alone_fails_where_the_fallback_succeeds():
 
 
 def test_gradient_flow_fallback_reaches_the_root():
-    from nejax import _game
+    from nejax._games import game as _game
 
     game, x_star = _monotone_game(9)
     x = _game._gradient_flow(game, jnp.zeros((6, 1)), 1e-10, 1e-10)
@@ -170,7 +170,7 @@ def test_gradient_flow_fallback_reaches_the_root():
 
 def test_game_parameters_are_data_sweep_vmap_and_grad():
     # A sweep over the parameters reuses one compilation of the NE solve.
-    from nejax import _game
+    from nejax._games import game as _game
 
     games = [_monotone_game(seed, kappa=1.0, scale=0.5) for seed in (0, 1, 2)]
     before = _game._newton.num_compiled
@@ -222,7 +222,7 @@ def _reverse_own_gradients(game, stacked):
 
 
 def test_scalar_actions_use_forward_mode_and_agree_with_grad():
-    from nejax import _game
+    from nejax._games import game as _game
 
     rng = np.random.default_rng(7)
     osnr = nx.scenarios.get("osnr_partial").game
@@ -246,7 +246,7 @@ def test_scalar_actions_use_forward_mode_and_agree_with_grad():
 
 
 def test_a_custom_vjp_cost_falls_back_to_grad():
-    from nejax import _game
+    from nejax._games import game as _game
 
     @jax.custom_vjp
     def square(x):

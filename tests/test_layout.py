@@ -1,28 +1,54 @@
-"""The package's modules import one another without cycles, deferred imports inside
-functions included (only imports for type checkers may point back)."""
+"""The package's layout: one private subpackage per layer, modules that import one
+another without cycles (deferred imports inside functions included; only imports for
+type checkers may point back), and functions short enough to read as named steps."""
 
 import ast
 import pathlib
 
 
 PACKAGE = pathlib.Path(__file__).parents[1] / "nejax"
+LAYERS = {
+    "_core", "_games", "_laws", "_loop", "_ensembles", "_tuning", "_analysis",
+    "_experiments", "_cli",
+}
+PUBLIC = {"disturbance", "laws", "scenarios"}
+MAX_CODE_LINES = 100
+
+
+def _name(path: pathlib.Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _exists(name: str) -> bool:
+    path = PACKAGE.parent.joinpath(*name.split("."))
+    return path.with_suffix(".py").is_file() or (path / "__init__.py").is_file()
 
 
 def _imports(path: pathlib.Path) -> set[str]:
+    """The nejax modules `path` imports (relative imports resolved)."""
     tree = ast.parse(path.read_text())
     type_only = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
             type_only |= {id(sub) for sub in ast.walk(node)}
+    package = _name(path).split(".")
+    if path.name != "__init__.py":
+        package = package[:-1]
     found = set()
     for node in ast.walk(tree):
-        if id(node) in type_only or not isinstance(node, ast.ImportFrom) or node.level != 1:
+        if id(node) in type_only or not isinstance(node, ast.ImportFrom) or node.level == 0:
             continue
-        if node.module:
-            found.add(node.module.split(".")[0])
-        else:
-            found |= {alias.name for alias in node.names}
-    return found
+        base = package[: len(package) - (node.level - 1)]
+        module = base + (node.module.split(".") if node.module else [])
+        for alias in node.names:
+            sub = ".".join(module + [alias.name])
+            found.add(sub if _exists(sub) else ".".join(module))
+    return found - {"nejax"}
+
+
+def _graph() -> dict[str, set[str]]:
+    return {_name(p): _imports(p) for p in PACKAGE.rglob("*.py")}
 
 
 def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -61,6 +87,50 @@ def test_the_cycle_finder_finds_a_cycle():
 
 
 def test_no_import_cycles():
-    graph = {p.stem: _imports(p) for p in PACKAGE.glob("*.py")}
-    assert {"_simulate", "_strategies", "_perturbed"} <= graph.keys()  # the package was read
+    graph = _graph()
+    assert {"nejax._loop.simulate", "nejax._ensembles.strategies"} <= graph.keys()
+    assert "nejax._loop.perturbed" in graph["nejax._loop.simulate"]  # imports resolved
     assert _cycles(graph) == []
+
+
+def test_every_private_module_lives_in_its_layer():
+    top = {p.name for p in PACKAGE.iterdir() if not p.name.startswith((".", "__pycache__"))}
+    assert top == LAYERS | PUBLIC | {"__init__.py", "py.typed"}
+    for layer in LAYERS:
+        init = PACKAGE / layer / "__init__.py"
+        assert ast.get_docstring(ast.parse(init.read_text())), f"{layer} says what it holds"
+
+
+def test_the_core_layer_depends_on_no_other():
+    graph = _graph()
+    for module, imported in graph.items():
+        if module.startswith("nejax._core"):
+            assert all(m.startswith("nejax._core") for m in imported), (module, imported)
+
+
+def _code_lines(node) -> int:
+    lines = node.end_lineno - node.lineno + 1
+    if ast.get_docstring(node, clean=False) is not None:
+        doc = node.body[0]
+        lines -= doc.end_lineno - doc.lineno + 1
+    return lines
+
+
+def test_no_function_is_longer_than_a_page_of_code():
+    """At most `MAX_CODE_LINES` lines of code per function, its docstring not counted."""
+    long = []
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if _code_lines(node) > MAX_CODE_LINES:
+                    long.append(f"{_name(path)}.{node.name}: {_code_lines(node)}")
+    assert long == []
+
+
+def test_the_program_fingerprint_reads_every_layer():
+    """A stored program is keyed by nejax's whole source, not only its own layer's."""
+    from nejax._core.program import source_files
+
+    names = {str(p.relative_to(PACKAGE)) for p in source_files()}
+    assert {"_loop/simulate.py", "_analysis/exact.py", "laws/_inertial.py"} <= names
+    assert names == {str(p.relative_to(PACKAGE)) for p in PACKAGE.rglob("*.py")}

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import nejax as nx
-from nejax import _montecarlo, _strategies
+from nejax._ensembles import montecarlo as _montecarlo, strategies as _strategies
 
 
 T1 = 10.0
@@ -203,7 +203,7 @@ _KILLED_RUN = """
 import sys, time
 import jax
 jax.config.update("jax_enable_x64", True)
-from nejax import _montecarlo
+from nejax._ensembles import montecarlo as _montecarlo
 sys.path.insert(0, {tests!r})
 from montecarlo_helpers import tiny_run
 
@@ -261,7 +261,7 @@ def test_more_processes_than_chunks_is_refused(sensor, monkeypatch):
 
 
 def test_cli_writes_results_and_plots(tmp_path):
-    from nejax._cli import main
+    from nejax._cli.cli import main
 
     out = tmp_path / "mc"
     argv = ["montecarlo", "sensor_velocity_full", "-n", "5", "--out", str(out), "--quiet",
@@ -374,7 +374,7 @@ def test_accuracy_chooses_a_tolerance_whose_error_is_the_one_asked(
 
 
 def _traces():
-    from nejax import _program
+    from nejax._core import program as _program
 
     return sum(s.traces for s in _program.statistics().values())
 

@@ -1,5 +1,5 @@
 """Time-varying graphs: switching schedules and random link failures
-(`nejax._network`)."""
+(`nejax._games.network`)."""
 
 from helpers import COMPILES, quadratic_game
 import jax

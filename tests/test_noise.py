@@ -41,7 +41,7 @@ from test_exact import (
 )
 
 import nejax as nx
-from nejax import _mismatch, _noise, _perturbed
+from nejax._loop import mismatch as _mismatch, noise as _noise, perturbed as _perturbed
 
 
 def heterogeneous_loop(seed=0, internal_model=True):
@@ -323,7 +323,7 @@ def test_stationary_covariance_solves_the_lyapunov_equation_under_jit_vmap_and_g
 
     # Quadratic in the intensity; vmap over it; grad of the stationary mean square
     # (on the tiny loop: small programs).
-    from nejax._linear_response import _stationary_covariance
+    from nejax._analysis.linear_response import _stationary_covariance
 
     loop = nx.ClosedLoop(TINY_GAME, TINY_AGENTS)
     x_flat = jnp.asarray(TINY_X_STAR).reshape(-1)

@@ -1,4 +1,4 @@
-"""The option objects of `nejax._options`: `InitialConditions` merged with the keyword
+"""The option objects of `nejax._core.options`: `InitialConditions` merged with the keyword
 forms, and a diffrax step-size controller turned into `(rtol, atol, adaptive)`."""
 
 import diffrax
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import nejax as nx
-from nejax._options import initial_conditions, step_size_options
+from nejax._core.options import initial_conditions, step_size_options
 
 
 X0 = np.array([[1.0], [-1.0]])

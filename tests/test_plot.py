@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import nejax as nx
-from nejax import _plot
+from nejax._experiments import plot as _plot
 
 
 def legends(fig):
@@ -264,7 +264,7 @@ def test_montecarlo_notes_do_not_report_round_off_as_a_finding():
 def test_montecarlo_envelope_axis_ignores_the_exact_zero_at_the_start(tmp_path):
     from matplotlib.figure import Figure
 
-    from nejax._montecarlo_cli import plotted
+    from nejax._cli.montecarlo_cli import plotted
 
     batch = synthetic_batch([1e-12, 2e-12, 3e-12, 4e-12], step=None)
     ax = Figure().subplots()

@@ -1,5 +1,5 @@
 """One program per shape: value-only variations compile nothing, and with the cache on
-a second process loads the programs instead of tracing them (`nejax._program`)."""
+a second process loads the programs instead of tracing them (`nejax._core.program`)."""
 
 import json
 import os
@@ -16,7 +16,7 @@ import optax
 import pytest
 
 import nejax as nx
-from nejax import _program
+from nejax._core import program as _program
 
 
 N = 3
@@ -241,7 +241,7 @@ _CHILD = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp, numpy as np
     import nejax as nx
-    from nejax import _program
+    from nejax._core import program as _program
     nx.enable_compilation_cache(sys.argv[1])
     scale = float(sys.argv[2])
     def cost(i, x):
@@ -292,7 +292,7 @@ def test_gains_on_the_host_equal_the_traced_map():
     the traced map's arithmetic."""
     import equinox as eqx
 
-    from nejax import _gains
+    from nejax._laws import gains as _gains
 
     agents = nx.Agents(
         order=[1, 2, 3], coefficients=[[], [1.5], [3.0, 2.0]],

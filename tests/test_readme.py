@@ -70,8 +70,8 @@ def test_quickstart_runs_and_reaches_the_ne():
 
 def test_nejax_quickstart_runs_readmes_example():
     # "`nejax quickstart` runs exactly this": the same horizon (the rest of the
-    # example is written out in `nejax._cli._quickstart`).
-    from nejax import _cli
+    # example is written out in `nejax._cli.cli._quickstart`).
+    from nejax._cli import cli as _cli
 
     t1 = float(re.search(r"t1=([0-9.]+)", BLOCKS[0]).group(1))
     quickstart = _cli.build_parser().commands["quickstart"]
@@ -79,7 +79,7 @@ def test_nejax_quickstart_runs_readmes_example():
 
 
 def test_nejax_quickstart_says_that_it_compiles(capsys, tmp_path, monkeypatch):
-    from nejax import _cli
+    from nejax._cli import cli as _cli
 
     # An empty cache folder: the first run compiles (a filled one loads the programs
     # stored there and compiles nothing).

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import nejax
-from nejax import _cli
-import nejax._scenarios
+from nejax._cli import cli as _cli
+import nejax._experiments.scenarios
 
 
 SCHEME_KEYS = {"t1", "final_actions", "final_ne_error", "tail_fluctuation", "status"}
@@ -101,7 +101,7 @@ def test_report_says_why_gradient_play_sits_above_the_ne(reproduced):
     np.testing.assert_allclose(total, bias + np.asarray(offset["tone_shift_db"]), atol=1e-12)
     assert np.all(np.abs(offset["tone_shift_db"]) < bias)
     assert offset["bias"] == entry["params"]["P0"] and offset["rest_point_status"] == "successful"
-    sc = nejax._scenarios.get("osnr_full")
+    sc = nejax._experiments.scenarios.get("osnr_full")
     rest = np.asarray(offset["rest_point"]).reshape(10, 1)
     F = np.asarray(nejax.pseudo_gradient(sc.game, rest))
     # (to 1e-3: at t1 the run still moves by its tail fluctuation, ~1e-5 mW)
@@ -117,7 +117,7 @@ def test_failing_scenario_exits_nonzero(tmp_path, capsys, monkeypatch):
     def broken(name, **kwargs):
         raise ValueError("`x0` must lie inside the cost's domain")
 
-    monkeypatch.setattr(nejax._scenarios, "get", broken)
+    monkeypatch.setattr(nejax._experiments.scenarios, "get", broken)
     code = _cli.main(["reproduce", "--out", str(tmp_path), "--only", "osnr_partial"])
     assert code == 1
     err = capsys.readouterr().err
@@ -130,7 +130,7 @@ import collections, contextlib, io, sys
 import jax
 counts = collections.Counter()
 jax.monitoring.register_event_listener(lambda event, **kw: counts.update([event]))
-from nejax._cli import main
+from nejax._cli.cli import main
 with contextlib.redirect_stdout(io.StringIO()):
     code = main(sys.argv[1:])
 print(code, counts["/jax/compilation_cache/cache_misses"], counts["/jax/compilation_cache/cache_hits"])

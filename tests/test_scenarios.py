@@ -50,7 +50,7 @@ SENSOR_GRAPH_DOC = [(1, 2), (2, 3), (3, 4), (4, 5), (5, 1), (1, 3), (2, 4)]
 
 
 def test_graph_lambda2_of_hand_built_laplacians():
-    from nejax import _scenarios
+    from nejax._experiments import scenarios as _scenarios
 
     # The sensor graph's Laplacian has the integer spectrum {0, 2, 3, 4, 5}; the
     # scenario's graph is checked against lambda_2 = 2 in
@@ -234,7 +234,7 @@ def test_unknown_scheme(osnr_full):
 
 
 def test_the_stored_osnr_graph_is_the_seeded_random_graph():
-    from nejax import _scenarios
+    from nejax._experiments import scenarios as _scenarios
 
     drawn = _scenarios._random_adjacency(
         jax.random.PRNGKey(_scenarios.OSNR_GRAPH_SEED), 10, _scenarios.OSNR_EDGE_PROBABILITY

@@ -10,7 +10,7 @@ from montecarlo_helpers import tiny_run
 import numpy as np
 import pytest
 
-from nejax import _sharding
+from nejax._ensembles import sharding as _sharding
 
 
 TESTS = str(Path(__file__).parent)
@@ -21,7 +21,9 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp, numpy as np
 import nejax as nx
-from nejax import _montecarlo, _sharding, _strategies
+from nejax._ensembles import montecarlo as _montecarlo
+from nejax._ensembles import sharding as _sharding
+from nejax._ensembles import strategies as _strategies
 sys.path.insert(0, {tests!r})
 from montecarlo_helpers import tiny_run
 """

@@ -383,7 +383,7 @@ def test_vmap_and_grad_over_game_parameters():
 
 
 def _traces():
-    from nejax import _program
+    from nejax._core import program as _program
 
     return sum(s.traces for s in _program.statistics().values())
 

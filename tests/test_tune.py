@@ -13,7 +13,7 @@ import pytest
 from scipy.linalg import expm
 
 import nejax as nx
-from nejax import _tune
+from nejax._tuning import tune as _tune
 
 
 # A two-agent scalar quadratic game: J_i = x_i^2 / 2 + x_i (x_j / 4 - a_i).
@@ -332,7 +332,7 @@ def test_tune_improves_held_out_loss(tuned):
 
 
 def test_cli_rejects_unknown_scenario():
-    from nejax._tune_cli import tuning_problem
+    from nejax._cli.tune_cli import tuning_problem
 
     with pytest.raises(ValueError, match="Unknown scenario 'nope' for `nejax tune`"):
         tuning_problem("nope")

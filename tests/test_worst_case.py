@@ -17,8 +17,8 @@ import scipy.optimize
 from test_exact import random_graph, random_loop, unstable_loop
 
 import nejax as nx
-from nejax import _worst_case
-from nejax._worst_case import ball_maximum, box_vertex_maximum
+from nejax._analysis import worst_case as _worst_case
+from nejax._analysis.worst_case import ball_maximum, box_vertex_maximum
 
 
 def uniform(W, num, shape, rng):

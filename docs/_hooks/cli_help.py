@@ -2,7 +2,7 @@
 
 A line `<!-- nejax-help COMMAND -->` (or `<!-- nejax-help -->` for the top level) is
 replaced by the help that `nejax COMMAND --help` prints, built from
-`nejax._cli.build_parser()` at 78 columns, so the page cannot fall behind the parser.
+`nejax._cli.cli.build_parser()` at 78 columns, so the page cannot fall behind the parser.
 """
 
 import os
@@ -13,7 +13,7 @@ MARKER = re.compile(r"^<!-- nejax-help ?(?P<command>[a-z]*) -->$", re.M)
 
 
 def _help(command: str) -> str:
-    from nejax._cli import build_parser
+    from nejax._cli.cli import build_parser
 
     columns = os.environ.get("COLUMNS")
     os.environ["COLUMNS"] = "80"  # argparse wraps at COLUMNS - 2, a code block's width

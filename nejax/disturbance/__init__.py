@@ -11,7 +11,7 @@ Pass an exosystem (or one per agent) to `nejax.Agents(disturbance=...)`; the age
 know $S$ and $D$, not $w(0)$, which is `nejax.simulate`'s `w0`.
 """
 
-from .._disturbance import (
+from .._games.disturbance import (
     bias_and_tones as bias_and_tones,
     constant as constant,
     Exosystem as Exosystem,

@@ -14,7 +14,7 @@
 `nejax reproduce` runs every scenario and writes the paper's figures.
 """
 
-from .._scenarios import (
+from .._experiments.scenarios import (
     get as get,
     NAMES as NAMES,
     osnr as osnr,

@@ -1,0 +1,1 @@
+"""Analysis without simulation: certificates, exact losses, linear responses, worst cases."""

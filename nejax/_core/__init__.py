@@ -1,0 +1,1 @@
+"""Shared infrastructure: types, argument checks, compiled programs, caches, progress, options."""

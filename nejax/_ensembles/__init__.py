@@ -1,0 +1,1 @@
+"""Ensembles of runs: `montecarlo`, its strategies, sets, results, checkpoints and sharding."""

@@ -1,0 +1,1 @@
+"""Games, graphs, time-varying networks and the disturbances' exosystems."""

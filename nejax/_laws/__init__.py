@@ -1,0 +1,1 @@
+"""Agent laws: the interface (`AbstractLaw`, `Plant`), the paper's law (`Agents`) and its gains."""

@@ -1,0 +1,1 @@
+"""The closed loop and its integration: vector field, communication, noise, mismatch, `simulate`."""

@@ -1,0 +1,1 @@
+"""Gain tuning: `tune`, its compiled losses and gradients."""
