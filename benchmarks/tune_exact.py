@@ -55,7 +55,7 @@ import nejax as nx  # noqa: E402
 from nejax import _tune_compiled as _tune  # noqa: E402
 from nejax._analysis.exact import _horizon, initial_conditions  # noqa: E402
 from nejax._cli.tune_cli import tuning_problem  # noqa: E402
-from nejax._ensembles.sets import sample_w  # noqa: E402
+from nejax._games.sets import sample_w  # noqa: E402
 from nejax._tuning.tune_data import _draw_graphs  # noqa: E402
 
 

@@ -5,7 +5,9 @@ Every public name is listed in `_EXPORTS` with the private module that defines i
 is imported from there on first use, so that `import nejax` (and the `nejax` command,
 which checks its arguments before anything heavy is loaded) does not pay for JAX,
 diffrax and matplotlib until they are needed. `dir(nejax)` and `nejax.__all__` list
-them all.
+them all. The private modules live in one folder per layer, from the bottom up:
+`_core`, `_games`, `_laws`, `_loop`, `_analysis`, `_ensembles`, `_experiments`,
+`_tuning` and `_cli`. Each layer imports only the layers before it.
 """
 
 import importlib
@@ -67,7 +69,7 @@ _EXPORTS = {
     "_core.options": ("InitialConditions",),
     "_ensembles.noise_statistics": ("NoiseStatistics",),
     "_experiments.plot": ("plot_graph", "plot_osnr", "plot_sensor"),
-    "_ensembles.sets": ("Ball", "Box", "RandomGraphs"),
+    "_games.sets": ("Ball", "Box", "RandomGraphs"),
     "_loop.simulate": ("simulate",),
     "_loop.solution": ("Solution", "status_name"),
     "_tuning.tune": ("tune", "TuneResult"),

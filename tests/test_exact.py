@@ -292,7 +292,7 @@ def test_expm_and_its_reverse_mode_gradient_match_scipy():
     # its value against `scipy.linalg.expm`, its custom VJP (the Frechet derivative by
     # the block matrix) against `scipy.linalg.expm_frechet` (Al-Mohy and Higham's
     # algorithm) entry by entry, small and large norms.
-    from nejax._analysis.linear import expm
+    from nejax._loop.linear import expm
 
     rng = np.random.default_rng(3)
     n = 4

@@ -7,10 +7,12 @@ import pathlib
 
 
 PACKAGE = pathlib.Path(__file__).parents[1] / "nejax"
-LAYERS = {
-    "_core", "_games", "_laws", "_loop", "_ensembles", "_tuning", "_analysis",
-    "_experiments", "_cli",
-}
+# Bottom to top: a layer imports only the layers before it.
+ORDER = [
+    "_core", "_games", "_laws", "_loop", "_analysis", "_ensembles", "_experiments",
+    "_tuning", "_cli",
+]
+LAYERS = set(ORDER)
 PUBLIC = {"disturbance", "laws", "scenarios"}
 MAX_CODE_LINES = 100
 
@@ -101,11 +103,17 @@ def test_every_private_module_lives_in_its_layer():
         assert ast.get_docstring(ast.parse(init.read_text())), f"{layer} says what it holds"
 
 
-def test_the_core_layer_depends_on_no_other():
-    graph = _graph()
-    for module, imported in graph.items():
-        if module.startswith("nejax._core"):
-            assert all(m.startswith("nejax._core") for m in imported), (module, imported)
+def test_each_layer_imports_only_the_layers_below_it():
+    upward = []
+    for module, imported in _graph().items():
+        layer = module.split(".")[1] if module.count(".") >= 2 else None
+        if layer not in LAYERS:
+            continue
+        for other in imported:
+            below = other.split(".")[1] if other.count(".") >= 1 else None
+            if below in LAYERS and ORDER.index(below) > ORDER.index(layer):
+                upward.append(f"{module} -> {other}")
+    assert upward == []
 
 
 def _code_lines(node) -> int:

@@ -41,8 +41,8 @@ from .._core import validate as check
 from .._core.custom_types import Array
 from .._core.program import program
 from .._loop.closed_loop import ClosedLoop, LoopState
+from .._loop.linear import affine_parts, flat_vector_field, is_affine, is_autonomous
 from .error_coordinates import raw_index
-from .linear import affine_parts, flat_vector_field, is_affine, is_autonomous
 
 
 class AffineStructure(eqx.Module):

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core.custom_types import Array
-from .._ensembles.sets import live_entries
+from .._games.sets import live_entries
 from .._laws.agent import structural_internal_model
 from .._loop.closed_loop import ClosedLoop, LoopState
 

@@ -49,13 +49,15 @@ from .._core.options import (
     InitialConditions,
 )
 from .._core.program import program
-from .._ensembles.sets import Ball, Box, check_shape, live_entries
 from .._games.game import Game, own_gradients
 from .._games.graph import Graph
 from .._games.network import refuse_time_varying
+from .._games.quadratic import is_quadratic
+from .._games.sets import Ball, Box, check_shape, live_entries
 from .._laws.agent import Agents, structural_internal_model
 from .._laws.law import AbstractLaw
 from .._loop.closed_loop import ClosedLoop, require_finite_field
+from .._loop.linear import affine_parts, expm, flat_vector_field
 from .affine_loop import (
     affine_model,
     affine_structure,
@@ -65,7 +67,6 @@ from .affine_loop import (
     steady_state,
 )
 from .error_coordinates import coordinates, traced_change_of_coordinates
-from .linear import affine_parts, expm, flat_vector_field
 from .lyapunov import solve_lyapunov
 
 
@@ -103,9 +104,6 @@ STATUS_REASONS = {
     ),
 }
 """`QuadraticLoss.status` codes and what they mean."""
-
-_AFFINE_RTOL = 1e-9
-
 
 class QuadraticLoss(eqx.Module):
     """An exact loss as a quadratic form in the initial exosystem state $w(0)$:
@@ -211,43 +209,6 @@ def _check_set(W, name: str, what: str) -> None:
 
 # --------------------------------------------------------------------------------------
 # Checks on the host.
-
-
-@program("nejax.gradient_second_difference")
-def _gradient_second_difference(game: Game, draws: Array):
-    y1, y2, v = draws[0], draws[1], draws[2]
-    values = jax.vmap(lambda s: own_gradients(game, s))(
-        jnp.stack([y1 + v, y1, y2 + v, y2])
-    )
-    return values[0] - values[1] - values[2] + values[3], jnp.max(jnp.abs(values))
-
-
-def is_quadratic(game: Game, *, seed: int = 1234) -> bool:
-    """Whether every agent's own gradient $\\nabla_i J_i$ is affine (the game is
-    quadratic), so that the closed loop is affine.
-
-    The same test as `nejax._analysis.linear.is_affine`, on the part of the closed loop that can
-    be nonlinear: the second difference $g(y_1 + v) - g(y_1) - g(y_2 + v) + g(y_2)$ of
-    the own gradients $g$ at random stacked profiles (standard normal draws of numpy's
-    generator seeded with `seed`) is zero (to `1e-9` of the largest $|g|$) for an
-    affine $g$ and non-zero with probability one otherwise. Non-finite values (a cost
-    evaluated outside its domain) count as not quadratic. Needs concrete game
-    parameters.
-    """
-    shape = (3, game.num_agents, game.num_actions)
-    draws = np.random.default_rng(seed).standard_normal(shape)
-    if isinstance(jnp.zeros(()), jax.core.Tracer):  # called while tracing (inside jit)
-        # Evaluate now all the same: the game is static data.
-        with jax.ensure_compile_time_eval():
-            diff, size = _gradient_second_difference.fn(game, jnp.asarray(draws))
-    else:
-        diff, size = _gradient_second_difference(game, draws)
-    diff, size = np.asarray(diff), np.asarray(size)
-    if not (np.all(np.isfinite(diff)) and np.isfinite(size)):
-        return False
-    return bool(
-        np.max(np.abs(diff), initial=0.0) <= _AFFINE_RTOL * max(1.0, float(size))
-    )
 
 
 def require_quadratic(game: Game, what: str = "the exact loss") -> None:

@@ -47,14 +47,14 @@ from .._core.program import program
 from .._games.game import equilibrium_or_given, Game
 from .._games.graph import Graph
 from .._games.network import refuse_time_varying
+from .._games.quadratic import is_quadratic
 from .._laws.agent import structural_internal_model
 from .._laws.law import AbstractLaw
 from .._loop.closed_loop import ClosedLoop
+from .._loop.linear import expm, flat_vector_field, is_affine
 from .._loop.noise import check_noise, diffusion_matrix, Noise, top_injection
 from .affine_loop import affine_structure, AffineStructure, require_time_invariant
 from .error_coordinates import coordinates, traced_change_of_coordinates
-from .exact import is_quadratic
-from .linear import expm, flat_vector_field, is_affine
 from .lyapunov import solve_lyapunov
 
 

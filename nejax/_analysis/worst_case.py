@@ -56,14 +56,16 @@ from .._core.options import (
     step_size_options,
 )
 from .._core.program import Program, program
-from .._ensembles.sets import Ball, Box, live_entries, sample_w
 from .._games.game import equilibrium_or_given, Game
 from .._games.graph import check_graphs, Graph
 from .._games.network import GraphSchedule, LinkFailures, refuse_time_varying
+from .._games.quadratic import is_quadratic
+from .._games.sets import Ball, Box, live_entries, sample_w
 from .._laws.agent import Agents, structural_internal_model
 from .._laws.gains import broadcast_law
 from .._laws.law import AbstractLaw
 from .._loop.closed_loop import ClosedLoop
+from .._loop.linear import is_affine, is_autonomous
 from .._loop.losses import loss_function
 from .._loop.simulate import simulate
 from .._loop.solution import Solution
@@ -76,7 +78,6 @@ from .exact import (
     CONVERGED,
     EXACT_LOSSES,
     initial_conditions,
-    is_quadratic,
     law_exact_loss,
     law_initial_state,
     NOT_FINITE,
@@ -86,7 +87,6 @@ from .exact import (
     require_quadratic,
     STATUS_REASONS,
 )
-from .linear import is_affine, is_autonomous
 
 
 METHODS = ("auto", "exact", "ascent")

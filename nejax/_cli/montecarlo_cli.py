@@ -33,7 +33,7 @@ def plotted(result, scenario: str):
 def disturbance_box(w0, spread: float):
     """The box $w_0 \\pm (\\mathrm{spread}\\,|w_0| + 0.1\\,\\mathrm{spread} \\max|w_0|)$
     around a nominal exosystem state (zero entries vary too)."""
-    from .._ensembles.sets import Box
+    from .._games.sets import Box
 
     w0 = jnp.asarray(w0)
     half = spread * jnp.abs(w0) + 0.1 * spread * jnp.max(jnp.abs(w0))

@@ -105,7 +105,7 @@ def _held_out_errors(args, problem: dict, sc, result):
     the hand-picked and the tuned agents, over the scenario's horizon."""
     import nejax as nx
 
-    from .._ensembles.sets import sample_w
+    from .._games.sets import sample_w
 
     w_test = sample_w(
         problem["W"], jax.random.PRNGKey(int(args.seed) + 12345), 4, problem["W"].low.shape

@@ -19,6 +19,7 @@ from .._core.progress import progress_bar, Stopwatch
 from .._games.game import cost_values, equilibrium_or_given, Game, nash_equilibrium
 from .._games.graph import check_graphs, Graph, with_canonical_edges
 from .._games.network import GraphSchedule, LinkFailures, resolve_network
+from .._games.sets import Ball, Box, live_entries, RandomGraphs, sample_w
 from .._laws.agent import Agents
 from .._loop import perturbed as perturbed
 from .._loop.closed_loop import ClosedLoop, require_finite_field
@@ -27,7 +28,6 @@ from .._loop.noise import Noise
 from .checkpoint import Checkpoint, Fingerprint, prepare_folder, versions
 from .montecarlo_result import MonteCarloResult
 from .noise_statistics import from_chunks
-from .sets import Ball, Box, live_entries, RandomGraphs, sample_w
 from .sharding import gather_chunks, num_local_devices, owned_chunks, process_layout
 from .strategies import (
     fixed_graph_linear_maps,

@@ -12,10 +12,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._core.axes import log_limits
 from .._games.graph import Graph
 from .._games.network import GraphSchedule, LinkFailures
+from .._games.sets import RandomGraphs
 from .._loop.solution import OUTCOME_NAMES, OUTCOME_SUCCESSFUL, status_name
-from .sets import RandomGraphs
 
 
 _SUCCESS = int(diffrax.RESULTS.successful._value)
@@ -359,7 +360,7 @@ class MonteCarloResult(eqx.Module):
 
     def plot_envelope(self, ax=None, *, time_unit: str = ""):
         """Minimum, geometric mean and maximum NE error over the batch, against time,
-        with the worst trajectory; the log axis spans the data (`nejax._experiments.plot.log_limits`:
+        with the worst trajectory; the log axis spans the data (`nejax._core.axes.log_limits`:
         an error of exactly 0, as at the start from the NE, does not stretch it)."""
         ax = _axes(ax)
         unit = f" ({time_unit})" if time_unit else ""
@@ -372,7 +373,6 @@ class MonteCarloResult(eqx.Module):
                 label="worst trajectory")
         ax.axhline(self.tol, color="k", lw=0.8, ls=":", label="tol")
         ax.set_yscale("log")
-        from .._experiments.plot import log_limits
 
         # From the data, not from the clipping floor: a batch that starts at the NE
         # has an error of exactly 0 at t = 0.

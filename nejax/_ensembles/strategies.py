@@ -8,24 +8,24 @@ from jax.flatten_util import ravel_pytree
 import jax.numpy as jnp
 import numpy as np
 
-from .._analysis.exact import is_quadratic
-from .._analysis.linear import (
-    affine_parts,
-    augmented_matrix,
-    flat_vector_field,
-    is_affine,
-    propagate,
-)
 from .._core.custom_types import Array
 from .._core.program import program
 from .._core.progress import announce_compilation
 from .._games.game import cost_values, Game
+from .._games.quadratic import is_quadratic
 from .._loop.closed_loop import (
     ClosedLoop,
     diverged,
     left_domain,
     state_scale,
     stop_conditions,
+)
+from .._loop.linear import (
+    affine_parts,
+    augmented_matrix,
+    flat_vector_field,
+    is_affine,
+    propagate,
 )
 from .._loop.solution import (
     outcome_code,

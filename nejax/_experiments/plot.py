@@ -16,6 +16,7 @@ from typing import Any, NamedTuple, Optional, Union
 
 import numpy as np
 
+from .._core.axes import log_limits
 from .._games.graph import Graph
 from .._loop.solution import Solution
 
@@ -464,22 +465,6 @@ def _osnr_handles(curves: dict, span: str, rest: bool, rest_label: str) -> list:
             Line2D([], [], color="0.45", linewidth=0.9, linestyle="-.", label=rest_label)
         )
     return handles
-
-
-def log_limits(*arrays, quantile: float = 1e-3) -> Optional[tuple[float, float]]:
-    """Limits of a log axis chosen from the data: from half the `quantile` of the
-    positive finite values to twice the largest. Values below the round-off floor
-    (machine epsilon times the largest value; e.g. an error exactly 0 at $t = 0$
-    stored as 1e-300) do not count, nor, through the quantile, do isolated dips.
-    `None` when no value is positive and finite."""
-    values = np.concatenate([np.asarray(a, float).ravel() for a in arrays])
-    values = values[np.isfinite(values) & (values > 0)]
-    if values.size == 0:
-        return None
-    top = float(values.max())
-    values = values[values >= top * np.finfo(float).eps]
-    bottom = float(np.quantile(values, quantile, method="inverted_cdf"))
-    return bottom / 2, top * 2
 
 
 class ErrorPanel(NamedTuple):

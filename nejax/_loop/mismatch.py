@@ -30,11 +30,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._analysis.linear import expm
 from .._core.custom_types import Array
 from .._core.validate import finite_array, to_device
 from .._games.disturbance import Exosystem
 from .closed_loop import ClosedLoop
+from .linear import expm
 
 
 class PlantDisturbance(eqx.Module):
@@ -45,7 +45,7 @@ class PlantDisturbance(eqx.Module):
     - `function`: the callable `d(t)`, or `None`.
     - `sizes`: the state size $q_i$ of each agent's plant exosystem.
 
-    $e^{S t}$ is `nejax._analysis.linear.expm` (scaling and squaring, the number of squarings
+    $e^{S t}$ is `nejax._loop.linear.expm` (scaling and squaring, the number of squarings
     chosen from $\\|S t\\|$ at run time), so plants of the same sizes share one
     compilation whatever their frequencies.
     """

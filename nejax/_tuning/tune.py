@@ -75,10 +75,10 @@ from .._core import validate as check
 from .._core.custom_types import Array, ArrayLike, Float, Int
 from .._core.options import InitialConditions
 from .._core.progress import progress_bar, Stopwatch
-from .._ensembles.sets import Ball, Box, live_entries
 from .._games.game import equilibrium_or_given, Game
 from .._games.graph import Graph
 from .._games.network import GraphSchedule, refuse_time_varying
+from .._games.sets import Ball, Box, live_entries
 from .._laws.agent import Agents
 from .._laws.gains import (
     agents_from_gains,

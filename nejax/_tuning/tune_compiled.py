@@ -18,7 +18,6 @@ from .._analysis.exact import (
     CONVERGED,
     EXACT_LOSSES,
     initial_conditions,
-    is_quadratic,
     quadratic_loss,
     QuadraticLoss,
     require_quadratic,
@@ -35,6 +34,7 @@ from .._core.program import program
 from .._core.progress import announce_compilation
 from .._games.game import equilibrium_or_given, Game
 from .._games.graph import Graph
+from .._games.quadratic import is_quadratic
 from .._laws.agent import Agents, structural_internal_model
 from .._laws.gains import agents_from_gains, broadcast_law, GainParameters
 from .._loop.losses import loss_function

@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 
 from .._core.custom_types import Array
-from .._ensembles.sets import Ball, Box, sample_w
 from .._games.graph import check_graphs, Graph
 from .._games.network import LinkFailures, SwitchingGraph
+from .._games.sets import Ball, Box, sample_w
 
 
 # --------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import numpy as np
 from .._analysis.exact import _horizon, CONVERGED, initial_conditions
 from .._analysis.worst_case import _unit_map, maximiser_plan
 from .._core.custom_types import Array
-from .._ensembles.sets import Ball, sample_w
+from .._games.sets import Ball, sample_w
 from .._laws.agent import structural_internal_model
 from .._laws.gains import agents_from_gains
 from .tune_compiled import (

@@ -17,7 +17,7 @@ import numpy as np
 
 from .._core.custom_types import Array, Float
 from .._core.program import program
-from .._loop.closed_loop import ClosedLoop, LoopState
+from .closed_loop import ClosedLoop, LoopState
 
 
 def flat_vector_field(
