@@ -323,7 +323,7 @@ def test_stationary_covariance_solves_the_lyapunov_equation_under_jit_vmap_and_g
 
     # Quadratic in the intensity; vmap over it; grad of the stationary mean square
     # (on the tiny loop: small programs).
-    from nejax._loop.linear_response import _stationary_covariance
+    from nejax._analysis.linear_response import _stationary_covariance
 
     loop = nx.ClosedLoop(TINY_GAME, TINY_AGENTS)
     x_flat = jnp.asarray(TINY_X_STAR).reshape(-1)
