@@ -162,9 +162,10 @@ def test_the_exact_loss_of_a_law_is_differentiable_and_vmaps_in_its_parameters()
     p = law.parameters()
     h = 1e-6
     numeric = [(loss(p.at[k].add(h)) - loss(p.at[k].add(-h))) / (2 * h) for k in range(2)]
-    np.testing.assert_allclose(jax.grad(loss)(p), numeric, rtol=1e-5)
+    # Inside the caller's jit: the host-side checks run on a generic concrete point.
+    np.testing.assert_allclose(jax.jit(jax.grad(loss))(p), numeric, rtol=1e-5)
     ps = jnp.stack([p, p + 0.1, p - 0.2])
-    np.testing.assert_allclose(jax.vmap(loss)(ps), [loss(q) for q in ps], rtol=1e-10)
+    np.testing.assert_allclose(jax.jit(jax.vmap(loss))(ps), [loss(q) for q in ps], rtol=1e-10)
 
 
 def test_exact_tools_say_which_law_they_cannot_serve():

@@ -39,7 +39,7 @@ import numpy as np
 
 from .._core import validate as check
 from .._core.custom_types import Array
-from .._core.program import program
+from .._core.program import program, run_now
 from .._loop.closed_loop import ClosedLoop, LoopState
 from .._loop.linear import affine_parts, flat_vector_field, is_affine, is_autonomous
 from .error_coordinates import raw_index
@@ -90,13 +90,6 @@ def require_affine_law(loop: ClosedLoop, template: LoopState, what: str) -> None
         )
 
 
-def _generic(loop: ClosedLoop, template: LoopState):
-    """`(loop, template)`, or a generic concrete point of their structure if traced."""
-    if check.is_traced((loop, template)):
-        return _perturbed(loop), _concrete(template)
-    return loop, template
-
-
 def affine_structure(loop: ClosedLoop, template: LoopState) -> AffineStructure:
     """The `AffineStructure` of `loop` (see this module's docstring, step 1): from the
     sparsity of the closed loop's Jacobian at `template` for perturbed values of the
@@ -113,7 +106,7 @@ def affine_structure(loop: ClosedLoop, template: LoopState) -> AffineStructure:
     live_actions = np.arange(loop.game.max_action_size)[None, :] < sizes[:, None]
     actions = np.sort(np.asarray(index.actions)[live_actions])
     everything_w = np.asarray(index.exosystem).reshape(-1)
-    A = np.asarray(_pattern_matrix(_perturbed(loop), _concrete(template)))
+    A = np.asarray(run_now(_pattern_matrix, *_generic(loop, template, always=True)))
     pattern = (A != 0) | ~np.isfinite(A)
     allowed = np.ones(size, bool)
     allowed[everything_w] = False
@@ -137,28 +130,31 @@ def _pattern_matrix(loop: ClosedLoop, template: LoopState) -> Array:
     return jax.jacfwd(f)(y)
 
 
-def _perturbed(loop: ClosedLoop) -> ClosedLoop:
-    """`loop` with every floating-point parameter of its law perturbed at random (traced
-    ones replaced by stand-ins near 1): a generic point with the same structure."""
+def _generic(loop: ClosedLoop, template: LoopState, *, always: bool = False):
+    """`(loop, template)` as they are when concrete (unless `always`), else a generic
+    concrete point of their structure: the law's floating-point parameters perturbed at
+    random (traced ones replaced by stand-ins near 1), the graph's traced weights by
+    ones, the template's traced leaves by zeros. Built eagerly, also inside a caller's
+    trace, so that host-side checks can read it."""
+    if not always and not check.is_traced((loop, template)):
+        return loop, template
     rng = np.random.default_rng(20121)
-    leaves, treedef = jax.tree_util.tree_flatten(loop.agents)
-    out = []
-    for leaf in leaves:
+
+    def perturbed(leaf):
         if not eqx.is_inexact_array(leaf):
-            out.append(leaf)
-            continue
+            return leaf
         u = rng.uniform(-1.0, 1.0, np.shape(leaf))
         base = np.ones(np.shape(leaf)) if check.is_traced(leaf) else np.asarray(leaf)
-        out.append(jnp.asarray(base * (1.0 + 0.25 * u) + 0.01 * u, leaf.dtype))
-    law = jax.tree_util.tree_unflatten(treedef, out)
-    return eqx.tree_at(lambda lp: lp.agents, loop, law)
+        return np.asarray(base * (1.0 + 0.25 * u) + 0.01 * u, leaf.dtype)
 
+    def concrete(fill):
+        return lambda x: fill(np.shape(x), x.dtype) if check.is_traced(x) else x
 
-def _concrete(template: LoopState) -> LoopState:
-    """`template` with zeros in place of traced leaves (only its shapes matter)."""
-    return jax.tree_util.tree_map(
-        lambda x: np.zeros(np.shape(x), x.dtype) if check.is_traced(x) else x, template
-    )
+    with jax.ensure_compile_time_eval():
+        law = jax.tree_util.tree_map(perturbed, loop.agents)
+        graph = jax.tree_util.tree_map(concrete(np.ones), loop.graph)
+        generic = ClosedLoop(loop.game, law, graph)
+    return generic, jax.tree_util.tree_map(concrete(np.zeros), template)
 
 
 def affine_model(

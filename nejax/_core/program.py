@@ -600,6 +600,19 @@ def _load(path: Path, structs) -> Optional[_Compiled]:
     return _Compiled(executable, out_tree)
 
 
+def run_now(prog: "Program", *args):
+    """`prog(*args)` on concrete arguments, evaluated now: also while a caller's
+    `jax.jit` or `jax.vmap` is tracing (host-side checks on static data, whose answer
+    decides the structure of what is traced)."""
+    if isinstance(jax.numpy.zeros(()), jax.core.Tracer):  # inside a caller's trace
+        with jax.ensure_compile_time_eval():
+            as_arrays = jax.tree_util.tree_map(
+                lambda x: jax.numpy.asarray(x) if isinstance(x, np.ndarray) else x, args
+            )
+            return prog.fn(*as_arrays)
+    return prog(*args)
+
+
 def program(name: str) -> Callable[[Callable], Program]:
     """Decorator: `@program("nejax.simulate")` makes a `Program` of a function."""
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core.custom_types import Array
-from .._core.program import program
+from .._core.program import program, run_now
 from .game import Game, own_gradients
 
 
@@ -36,12 +36,8 @@ def is_quadratic(game: Game, *, seed: int = 1234) -> bool:
     """
     shape = (3, game.num_agents, game.num_actions)
     draws = np.random.default_rng(seed).standard_normal(shape)
-    if isinstance(jnp.zeros(()), jax.core.Tracer):  # called while tracing (inside jit)
-        # Evaluate now all the same: the game is static data.
-        with jax.ensure_compile_time_eval():
-            diff, size = _gradient_second_difference.fn(game, jnp.asarray(draws))
-    else:
-        diff, size = _gradient_second_difference(game, draws)
+    # The game is static data: evaluated now, also inside a caller's jit.
+    diff, size = run_now(_gradient_second_difference, game, draws)
     diff, size = np.asarray(diff), np.asarray(size)
     if not (np.all(np.isfinite(diff)) and np.isfinite(size)):
         return False

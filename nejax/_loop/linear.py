@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core.custom_types import Array, Float
-from .._core.program import program
+from .._core.program import program, run_now
 from .closed_loop import ClosedLoop, LoopState
 
 
@@ -75,7 +75,7 @@ def is_affine(
     """
     size = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(template))
     draws = np.random.default_rng(seed).standard_normal((3, size))
-    diff, scale = jax.device_get(_second_difference(loop, template, draws))
+    diff, scale = jax.device_get(run_now(_second_difference, loop, template, draws))
     if not (np.all(np.isfinite(diff)) and np.isfinite(scale)):
         return False
     return bool(np.max(np.abs(diff), initial=0.0) <= rtol * max(1.0, float(scale)))
@@ -102,7 +102,9 @@ def is_autonomous(
     size = sum(int(np.size(leaf)) for leaf in jax.tree_util.tree_leaves(template))
     rng = np.random.default_rng(seed)
     draws, times = rng.standard_normal(size), np.concatenate([[0.0], rng.uniform(0, 100, 3)])
-    diff, scale = jax.device_get(_time_difference(loop, template, draws, times))
+    diff, scale = jax.device_get(
+        run_now(_time_difference, loop, template, draws, times)
+    )
     if not (np.all(np.isfinite(diff)) and np.isfinite(scale)):
         return False
     return bool(np.max(np.abs(diff), initial=0.0) <= rtol * max(1.0, float(scale)))
