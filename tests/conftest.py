@@ -1,4 +1,7 @@
+import atexit
 import os
+import shutil
+import tempfile
 
 
 # The suite is compile-bound: LLVM's optimisation passes cost more time than the
@@ -9,6 +12,15 @@ import os
 os.environ["XLA_FLAGS"] = (
     os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
 ).strip()
+
+# Every test process its own compilation cache, removed at exit. The guide and the
+# notebooks turn the cache on (`nx.enable_compilation_cache()`). With one shared
+# folder (the user's default) two xdist workers and their notebook kernels read and
+# write the same entries at once, and once in a clean-clone run a worker died of a
+# segfault inside JAX's cache read (`compilation_cache.get_executable_and_time`).
+_cache = tempfile.mkdtemp(prefix="nejax-test-cache-")
+os.environ["NEJAX_CACHE_DIR"] = _cache
+atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
 import jax
 
