@@ -252,15 +252,29 @@ def sensor_network(
         **_sensor_record(r, order, information, d, exo, w0, observer_poles, K, b, graph),
         **_start_and_solve_record(x0, xi0, partial, t1, num_saves, solver, rtol, atol),
     }
+    return _scenario(
+        f"sensor_{kind}_{information}", SCHEMES, game, agents, graph, x0, xi0, w0,
+        x_star, partial, (t1, num_saves, solver, rtol, atol), 1e6, params,
+    )
+
+
+def _scenario(
+    name, schemes, game, agents, graph, x0, xi0, w0, x_star, partial, solve,
+    divergence_bound, params,
+) -> Scenario:
+    """The `Scenario` of both builders: initial states on the device (every agent's
+    estimates start at `x0` in partial information), `solve` is `(t1, num_saves,
+    solver, rtol, atol)` (`solver=None`: `diffrax.Tsit5()`)."""
+    t1, num_saves, solver, rtol, atol = solve
     return Scenario(
-        name=f"sensor_{kind}_{information}",
-        schemes=SCHEMES,
+        name=name,
+        schemes=schemes,
         game=game,
         agents=agents,
         graph=graph,
         x0=_device(x0),
         xi0=_device(xi0),
-        estimates0=_device(np.tile(x0[None], (n_agents, 1, 1))) if partial else None,
+        estimates0=_device(np.tile(x0[None], (len(x0), 1, 1))) if partial else None,
         w0=_device(w0),
         x_star=x_star,
         t1=float(t1),
@@ -268,7 +282,7 @@ def sensor_network(
         solver=diffrax.Tsit5() if solver is None else solver,
         rtol=float(rtol),
         atol=float(atol),
-        divergence_bound=1e6,
+        divergence_bound=divergence_bound,
         params=params,
     )
 
@@ -479,24 +493,10 @@ def osnr(
         ),
         **_start_and_solve_record(x0[:, 0], xi0, partial, t1, num_saves, solver, rtol, atol),
     }
-    return Scenario(
-        name=f"osnr_{information}",
-        schemes=("gradient_play", "internal_model"),
-        game=game,
-        agents=agents,
-        graph=graph,
-        x0=_device(x0),
-        xi0=_device(xi0),
-        estimates0=_device(np.tile(x0[None], (n, 1, 1))) if partial else None,
-        w0=_device(w0),
-        x_star=x_star,
-        t1=float(t1),
-        num_saves=int(num_saves),
-        solver=diffrax.Tsit5() if solver is None else solver,
-        rtol=float(rtol),
-        atol=float(atol),
-        divergence_bound=None if partial else 1e6,
-        params=params,
+    return _scenario(
+        f"osnr_{information}", ("gradient_play", "internal_model"), game, agents, graph,
+        x0, xi0, w0, x_star, partial, (t1, num_saves, solver, rtol, atol),
+        None if partial else 1e6, params,
     )
 
 
