@@ -91,11 +91,27 @@ def _diffrax_one(problem: Problem, idx, w):
             (lambda t, y, a, **kw: left(y), lambda t, y, a, **kw: beyond(y))
         )
     controller, dt0 = _step_rule(problem, jump_ts=loop.jump_ts)
+    sol, ne, y1, outcome = _solve_saved(
+        problem, loop.vector_field, dt0, y0, saveat, controller, event
+    )
+    return dict(
+        ne=ne,
+        consensus=jnp.linalg.norm(_consensus_vector(loop, y1)),
+        actions=_final_actions(loop, y1),
+        code=jnp.asarray(sol.result._value, jnp.int32),
+        outcome=outcome,
+        lambda2=_lambda2(problem, loop),
+    )
+
+
+def _solve_saved(problem: Problem, field, dt0, y0, saveat, controller, event):
+    """`(sol, ne, y1, outcome)`: one diffrax solve over the problem's save times,
+    unthrown, saving the NE error and the final state (`saveat`'s two sub-saves)."""
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(loop.vector_field),
+        diffrax.ODETerm(field),
         problem.solver,
-        ts[0],
-        ts[-1],
+        problem.ts[0],
+        problem.ts[-1],
         dt0,
         y0,
         saveat=saveat,
@@ -106,14 +122,8 @@ def _diffrax_one(problem: Problem, idx, w):
     )
     ne, y1 = sol.ys
     y1 = jax.tree_util.tree_map(lambda a: a[-1], y1)
-    return dict(
-        ne=ne,
-        consensus=jnp.linalg.norm(_consensus_vector(loop, y1)),
-        actions=_final_actions(loop, y1),
-        code=jnp.asarray(sol.result._value, jnp.int32),
-        outcome=outcome_code(sol.result, sol.event_mask if event is not None else None),
-        lambda2=_lambda2(problem, loop),
-    )
+    outcome = outcome_code(sol.result, sol.event_mask if event is not None else None)
+    return sol, ne, y1, outcome
 
 
 def _held_one(problem: Problem, idx, w):
@@ -207,22 +217,7 @@ def _batched_state(problem: Problem, batch):
         event = diffrax.Event((any_left, any_diverged))
     # One graph schedule for the chunk (per-trajectory failures run with `vmap`).
     controller, dt0 = _step_rule(problem, norm=_batch_max_rms, jump_ts=base.jump_ts)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field),
-        problem.solver,
-        problem.ts[0],
-        problem.ts[-1],
-        dt0,
-        y0,
-        saveat=saveat,
-        stepsize_controller=controller,
-        max_steps=problem.max_steps,
-        throw=False,
-        event=event,
-    )
-    ne, y1 = sol.ys
-    y1 = jax.tree_util.tree_map(lambda a: a[-1], y1)
-    outcome = outcome_code(sol.result, sol.event_mask if event is not None else None)
+    sol, ne, y1, outcome = _solve_saved(problem, field, dt0, y0, saveat, controller, event)
     return dict(
         ne=ne.T,
         outcome=jnp.broadcast_to(outcome, idx.shape),
