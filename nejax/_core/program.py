@@ -29,6 +29,7 @@ import functools
 import hashlib
 import importlib.metadata
 import inspect
+import itertools
 import os
 from pathlib import Path
 import pickle
@@ -38,10 +39,13 @@ import threading
 import time
 import types
 from typing import Any, Optional
+import warnings
 
 import equinox as eqx
 import jax
 import numpy as np
+
+from . import memory_maps
 
 
 # ----------------------------------------------------------------------------------
@@ -328,7 +332,8 @@ class ProgramStatistics:
     (programs written to it), `calls`, `trace_seconds` (tracing and lowering) and
     `compile_seconds` (XLA, or loading from its cache) spent building them, and
     `unstored`, why the last program that could not be stored was not (`None` if all
-    could)."""
+    could), and `released`, programs let go to keep the process under the system's
+    limit on memory maps (`release_programs`)."""
 
     traces: int = 0
     loaded: int = 0
@@ -337,6 +342,7 @@ class ProgramStatistics:
     trace_seconds: float = 0.0
     compile_seconds: float = 0.0
     unstored: Optional[str] = None
+    released: int = 0
 
 
 _REGISTRY: dict[str, "Program"] = {}
@@ -357,10 +363,15 @@ def store_dir() -> Optional[Path]:
 
 
 class _Compiled:
-    __slots__ = ("executable", "out_tree")
+    __slots__ = ("executable", "out_tree", "last_used", "maps")
 
     def __init__(self, executable, out_tree):
         self.executable, self.out_tree = executable, out_tree
+        self.last_used = next(_CLOCK)
+        self.maps = 0
+
+
+_CLOCK = itertools.count()
 
 
 def _is_tracer(x) -> bool:
@@ -412,6 +423,7 @@ class Program:
         if compiled is None:
             compiled = self._build(key, leaves, in_tree, static, (args, kwargs))
         self.stats.calls += 1
+        compiled.last_used = next(_CLOCK)
         out = compiled.executable(*leaves)
         return jax.tree_util.tree_unflatten(compiled.out_tree, out)
 
@@ -436,6 +448,7 @@ class Program:
         try:
             compiled = self._make(leaves, in_tree, static, tree)
             self._compiled[key] = compiled
+            _count_maps(compiled)
             return compiled
         finally:
             with self._lock:
@@ -598,6 +611,106 @@ def _load(path: Path, structs) -> Optional[_Compiled]:
     except Exception:  # noqa: BLE001 - a damaged or foreign file is rebuilt
         return None
     return _Compiled(executable, out_tree)
+
+
+# ----------------------------------------------------------------------------------
+# Staying under the system's limit on memory maps (see `nejax._core.memory_maps`).
+
+_maps_lock = threading.Lock()
+_last_map_count: list = [None]
+_warned_foreign = [False]
+
+
+def _count_maps(compiled: _Compiled) -> None:
+    """After a build: how many maps `compiled` took, and past `memory_maps.HIGH` of
+    the limit, `release_programs` down to `memory_maps.LOW` of it."""
+    count, limit = memory_maps.map_count(), memory_maps.map_limit()
+    if count is None or limit is None:
+        return
+    with _maps_lock:
+        before, _last_map_count[0] = _last_map_count[0], count
+        compiled.maps = 0 if before is None else max(count - before, 0)
+    if count > memory_maps.HIGH * limit:
+        release_programs(int(memory_maps.LOW * limit), keep=compiled)
+
+
+def _by_last_use() -> list:
+    """`(program, key)` of every compiled program, least recently used first (the
+    list holds no program, so that one popped from its `Program` is freed)."""
+    live = [
+        (compiled.last_used, id(prog), prog, key)
+        for prog in list(_REGISTRY.values())
+        for key, compiled in list(prog._compiled.items())
+    ]
+    live.sort(key=lambda entry: entry[:2])
+    return [(prog, key) for _, _, prog, key in live]
+
+
+def release_programs(target: int = 0, *, keep: Optional[_Compiled] = None) -> int:
+    """Let go of nejax's compiled programs, least recently used first, until the
+    process holds at most `target` memory maps (default 0: all of them), and return
+    how many were let go. A released program is built again when next used (loaded
+    from the compilation cache where it is on). Called by nejax itself when the maps
+    near the system's limit, past which XLA cannot load code and the process dies."""
+    released = 0
+    with _maps_lock:
+        before = count = memory_maps.map_count()
+        pending = 0
+        for prog, key in _by_last_use():
+            if count is not None and count <= target:
+                break
+            if prog._compiled.get(key) is keep:
+                continue
+            compiled = prog._compiled.pop(key, None)
+            if compiled is None:
+                continue
+            prog.stats.released += 1
+            released += 1
+            pending += compiled.maps
+            del compiled  # its executable, and with it its maps, go now
+            if count is not None and count - pending <= target:
+                count, pending = memory_maps.map_count(), 0
+        after = memory_maps.map_count()
+        _last_map_count[0] = after
+    if before is not None and target > 0:
+        _warn_released(released, before, after)
+    return released
+
+
+def _user_stacklevel() -> int:
+    """The `stacklevel` of `warnings.warn`, called here, that names the first frame
+    outside nejax (the user's line that needed the program)."""
+    frame, level = inspect.currentframe().f_back, 1
+    while frame is not None and frame.f_globals.get("__name__", "").startswith("nejax"):
+        frame, level = frame.f_back, level + 1
+    return level
+
+
+def _warn_released(released: int, before: int, after: int) -> None:
+    limit = memory_maps.map_limit()
+    where = (
+        f"this process held {before} memory maps, {before / limit:.0%} of the "
+        f"system's limit ({limit}, vm.max_map_count), past which XLA cannot load "
+        "compiled code and the process crashes"
+    )
+    if released:
+        warnings.warn(
+            f"nejax: {where}; released the {released} least recently used of nejax's "
+            f"compiled programs ({before - after} maps). They are built again when "
+            "next used, from the compilation cache where it is on.",
+            RuntimeWarning,
+            stacklevel=_user_stacklevel(),
+        )
+    if after > memory_maps.HIGH * limit and not _warned_foreign[0]:
+        _warned_foreign[0] = True
+        warnings.warn(
+            f"nejax: {where}, and {after} remain after releasing nejax's programs. "
+            "They belong to other compiled programs (your own `jax.jit` functions): "
+            "`jax.clear_caches()` lets go of them, or raise the limit "
+            "(`sysctl vm.max_map_count=262144`).",
+            RuntimeWarning,
+            stacklevel=_user_stacklevel(),
+        )
 
 
 def run_now(prog: "Program", *args):
