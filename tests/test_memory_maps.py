@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 
 import nejax as nx
-from nejax._core import memory_maps
-from nejax._core import program as _program
+from nejax._core import memory_maps, program as _program
 
 
 pytestmark = pytest.mark.skipif(
