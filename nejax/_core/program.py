@@ -16,7 +16,9 @@ leaves of its arguments are inputs of the compiled program and everything else
   it (`fingerprint`: the jaxprs of the user's costs, the structure of every argument,
   the shapes of its arrays, nejax's source and the versions of its dependencies), so
   that a new process loads the program and compiles it from JAX's cache without
-  tracing it again.
+  tracing it again;
+- is let go of, least recently used first, when the process nears the system's limit
+  on memory maps (`nejax._core.memory_maps`), and built again when next used.
 
 Called on traced arguments (inside a user's `jax.jit`, `jax.vmap` or `jax.grad`), a
 program is the plain function, traced with the caller's.
