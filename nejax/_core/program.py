@@ -672,7 +672,7 @@ def release_programs(target: int = 0, *, keep: Optional[_Compiled] = None) -> in
             del compiled  # its executable, and with it its maps, go now
             if count is not None and count - pending <= target:
                 count, pending = memory_maps.map_count(), 0
-        after = memory_maps.map_count()
+        after = count if pending == 0 else memory_maps.map_count()
         _last_map_count[0] = after
     if before is not None and target > 0:
         _warn_released(released, before, after)
